@@ -1,0 +1,245 @@
+"""The service config (TOML): robot, buses, joints, controller, telemetry, recording, safety.
+
+Validated at load: every error names the file, the field and the allowed range. Nothing is
+read from the environment or from dot-files: the file is the whole truth.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from hil.errors import ConfigError
+from hil.scenario import Scenario, load_scenario
+from hil.validate import Table
+
+PROTOCOLS = ("cia402", "mit")
+CLOCKS = ("realtime", "lockstep")
+DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """One CAN bus, opened as `can.Bus(interface=..., channel=..., bitrate=..., fd=...)`.
+
+    interface "hilbus" is the userspace bus; channel "auto" lets `hil demo` start a hub.
+    """
+
+    name: str
+    interface: str = "hilbus"
+    channel: str = "auto"
+    bitrate: int = 1_000_000
+    fd: bool = False
+    data_bitrate: int = 5_000_000
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    name: str
+    bus: str
+    protocol: str
+    node_id: int
+    gear_ratio: float = 1.0
+    counts_per_rev: int = 16384
+    rated_torque: float = 1.0
+    torque_limit: float = 20.0
+    velocity_limit: float = 10.0
+    position_min: float = -3.14
+    position_max: float = 3.14
+    motor_model: str = ""  # MIT: key into configs/motors.toml
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    name: str = "ismc"
+    rate_hz: float = 1000.0
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    enabled: bool = True
+    listen: tuple[str, ...] = (DEFAULT_ZENOH_ENDPOINT,)
+    connect: tuple[str, ...] = ()
+    zenoh_config: str = ""  # a Zenoh JSON5 file that replaces the loopback default
+    decimation: int = 10
+
+
+@dataclass(frozen=True)
+class RecordingConfig:
+    enabled: bool = True
+    dir: str = "runs"
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    missing_frame_limit: int = 20  # consecutive cycles without fresh feedback before a fault stop
+    soft_start_s: float = 0.0  # blend the reference from the measured pose over this time
+
+
+@dataclass(frozen=True)
+class HilConfig:
+    path: str
+    robot: str
+    scenario: Scenario
+    buses: tuple[BusConfig, ...]
+    joints: tuple[JointConfig, ...]
+    controller: ControllerConfig
+    telemetry: TelemetryConfig
+    recording: RecordingConfig
+    safety: SafetyConfig
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.joints)
+
+    def bus(self, name: str) -> BusConfig:
+        for b in self.buses:
+            if b.name == name:
+                return b
+        raise KeyError(name)
+
+    def with_bus_channels(self, channels: dict[str, tuple[str, str]]) -> "HilConfig":
+        """Copy with some buses re-pointed: {bus name: (interface, channel)}."""
+        buses = tuple(replace(b, interface=channels[b.name][0], channel=channels[b.name][1])
+                      if b.name in channels else b for b in self.buses)
+        return replace(self, buses=buses)
+
+
+def load_config(path: str | Path) -> HilConfig:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(str(path), "<file>", "does not exist") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(str(path), "<syntax>", str(err)) from None
+    return parse_config(data, str(path))
+
+
+def parse_config(data: dict[str, Any], path: str) -> HilConfig:
+    root = Table(data, path)
+    base = Path(path).resolve().parent
+
+    robot_t = root.table("robot", required=True)
+    robot = robot_t.string("name")
+    if not robot or any(c in robot for c in "/*$?# "):
+        raise robot_t.error("name", f"must be a non-empty Zenoh key chunk (no / * $ ? # or spaces), got {robot!r}")
+    scenario_ref = robot_t.string("scenario")
+    # a .toml path is relative to this config file; a bare name is a shipped scenario
+    scenario_path = str((base / scenario_ref).resolve()) if scenario_ref.endswith(".toml") else scenario_ref
+    try:
+        scenario = load_scenario(scenario_path)
+    except ConfigError as err:
+        raise ConfigError(path, robot_t.field("scenario"), str(err)) from None
+    robot_t.finish()
+
+    buses = tuple(_bus(t) for t in root.tables("bus"))
+    if not buses:
+        raise root.error("bus", "at least one [[bus]] is required")
+    names = [b.name for b in buses]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            raise root.error(f"bus[{i}].name", f"duplicate bus name {name!r}")
+
+    joints = tuple(_joint(t, set(names)) for t in root.tables("joint"))
+    if len(joints) != scenario.n_joints:
+        raise root.error("joint", f"the scenario {scenario.name} has {scenario.n_joints} joints, the config lists {len(joints)}")
+    seen: set[tuple[str, int]] = set()
+    for i, j in enumerate(joints):
+        key = (j.bus, j.node_id)
+        if key in seen:
+            raise root.error(f"joint[{i}].node_id", f"node id {j.node_id} is used twice on bus {j.bus}")
+        seen.add(key)
+        protocols = {k.protocol for k in joints if k.bus == j.bus}
+        if len(protocols) > 1:
+            raise root.error(f"joint[{i}].protocol", f"bus {j.bus} mixes protocols {sorted(protocols)}: use one protocol per bus")
+
+    ctrl_t = root.table("controller")
+    controller = ControllerConfig(
+        name=ctrl_t.string("name", scenario.controller),
+        rate_hz=ctrl_t.number("rate_hz", scenario.rate_hz, lo=1.0, hi=20000.0),
+        params={**scenario.controller_params, **dict(ctrl_t.raw("params", {}))},
+    )
+    ctrl_t.finish()
+
+    tel_t = root.table("telemetry")
+    zenoh_file = tel_t.string("zenoh_config", "")
+    if zenoh_file:
+        zenoh_file = str((base / zenoh_file).resolve())
+        if not Path(zenoh_file).exists():
+            raise tel_t.error("zenoh_config", f"file {zenoh_file} does not exist")
+    telemetry = TelemetryConfig(
+        enabled=tel_t.boolean("enabled", True),
+        listen=tuple(_endpoints(tel_t, "listen", [DEFAULT_ZENOH_ENDPOINT])),
+        connect=tuple(_endpoints(tel_t, "connect", [])),
+        zenoh_config=zenoh_file,
+        decimation=tel_t.integer("decimation", 10, lo=1, hi=10000),
+    )
+    tel_t.finish()
+
+    rec_t = root.table("recording")
+    recording = RecordingConfig(enabled=rec_t.boolean("enabled", True), dir=rec_t.string("dir", "runs"))
+    rec_t.finish()
+
+    saf_t = root.table("safety")
+    safety = SafetyConfig(
+        missing_frame_limit=saf_t.integer("missing_frame_limit", 20, lo=1, hi=100000),
+        soft_start_s=saf_t.number("soft_start_s", 0.0, lo=0.0, hi=60.0),
+    )
+    saf_t.finish()
+    root.finish()
+    return HilConfig(path=path, robot=robot, scenario=scenario, buses=buses, joints=joints,
+                     controller=controller, telemetry=telemetry, recording=recording, safety=safety)
+
+
+def _bus(t: Table) -> BusConfig:
+    cfg = BusConfig(
+        name=t.string("name"),
+        interface=t.string("interface", "hilbus"),
+        channel=t.string("channel", "auto"),
+        bitrate=t.integer("bitrate", 1_000_000, lo=10_000, hi=1_000_000),
+        fd=t.boolean("fd", False),
+        data_bitrate=t.integer("data_bitrate", 5_000_000, lo=1_000_000, hi=8_000_000),
+        options=dict(t.raw("options", {})),
+    )
+    t.finish()
+    return cfg
+
+
+def _joint(t: Table, bus_names: set[str]) -> JointConfig:
+    name = t.string("name")
+    bus = t.string("bus")
+    if bus not in bus_names:
+        raise t.error("bus", f"no [[bus]] named {bus!r} (known: {', '.join(sorted(bus_names))})")
+    protocol = t.string("protocol", "cia402", choices=PROTOCOLS)
+    node_id = t.integer("node_id", lo=1, hi=127)
+    limits = t.numbers("position_limits", [-3.14, 3.14], length=2)
+    if limits[0] >= limits[1]:
+        raise t.error("position_limits", f"must be [min, max] with min < max, got {limits}")
+    motor_model = t.string("motor_model", "")
+    if protocol == "mit" and not motor_model:
+        raise t.error("motor_model", "is required for protocol 'mit' (e.g. \"AK80-9\", \"DM4310\")")
+    cfg = JointConfig(
+        name=name, bus=bus, protocol=protocol, node_id=node_id,
+        gear_ratio=t.number("gear_ratio", 1.0, lo=0.0, lo_open=True, hi=10000.0),
+        counts_per_rev=t.integer("counts_per_rev", 16384, lo=1, hi=2**31 - 1),
+        rated_torque=t.number("rated_torque", 1.0, lo=0.0, lo_open=True, hi=10000.0),
+        torque_limit=t.number("torque_limit", 20.0, lo=0.0, lo_open=True, hi=10000.0),
+        velocity_limit=t.number("velocity_limit", 10.0, lo=0.0, lo_open=True, hi=1000.0),
+        position_min=limits[0], position_max=limits[1], motor_model=motor_model,
+    )
+    t.finish()
+    return cfg
+
+
+def _endpoints(t: Table, key: str, default: list[str]) -> list[str]:
+    value = t.raw(key, default)
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise t.error(key, f"must be a list of Zenoh endpoints like \"{DEFAULT_ZENOH_ENDPOINT}\", got {value!r}")
+    for v in value:
+        if "/" not in v:
+            raise t.error(key, f"{v!r} is not a Zenoh endpoint (expected e.g. \"{DEFAULT_ZENOH_ENDPOINT}\")")
+    return value
