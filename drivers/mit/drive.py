@@ -1,0 +1,333 @@
+"""Host side of the MIT protocol: the motors of one CAN bus, run cyclically (drivers.base.CyclicBus).
+
+Cycle k, as the loop calls it: ``begin_cycle()`` (nothing: MIT has no SYNC), ``collect(deadline)``
+(the replies to cycle k-1's commands), ``feedback(...)``, controller step, ``send_torques(τ_k)``
+(one command per motor; each motor applies it on receipt and answers at once).
+
+One-period state delay: a motor answers a command with the state it had when the command
+arrived, and the host reads that answer at the next cycle. So the state used at cycle k is
+the reply to the command of cycle k-1 (at cycle 0: the reply to ENTER_MOTOR_MODE). MIT frames
+carry no sequence number, so a reply that arrives after its deadline is indistinguishable from
+the next one; it is used as the freshest state and the lateness shows in ``counters.missing``.
+
+Pure torque control only: kp = kd = 0, t_ff = τ, clamped to the motor's T range (counted in
+``counters.extra["torque_clamped"]``). A non-finite τ is sent as 0 and counted
+(``"torque_nonfinite"``): the supervisor should have caught it; the motor must not get garbage.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Sequence
+
+import can
+import numpy as np
+
+from drivers.base import BusCounters, DriveLifecycle, DriveStatus, FrameSink
+from drivers.errors import DriveError, DriveFaultError, DriveTimeoutError, ProtocolDecodeError
+from drivers.mit.codec import (
+    REPLY_DLCS,
+    T_BITS,
+    MitSpecial,
+    ReplyFlavour,
+    decode_reply,
+    encode_command,
+    float_to_uint,
+    reply_error_is_fault,
+    reply_error_text,
+    special_frame,
+)
+from drivers.mit.models import MitMotor
+
+__all__ = ["MitBus", "MitMotor", "DEFAULT_START_TIMEOUT", "CYCLIC_SEND_TIMEOUT"]
+
+DEFAULT_START_TIMEOUT = 5.0
+#: Longest a cyclic send may wait for room in the adapter's TX queue (s). A full queue is
+#: counted (extra["tx_errors"]), not waited out: the loop's deadline matters more.
+CYCLIC_SEND_TIMEOUT = 0.001
+
+
+class MitBus:
+    """MIT motors on one python-can bus (host side); implements drivers.base.CyclicBus.
+
+    :param bus: injected python-can bus; MitBus never shuts it down.
+    :param motors: one MitMotor per joint, in joint order.
+    :param reply_flavour: layout of reply bytes 0/6/7 (all motors of one bus share it).
+    :param fd: send commands as CAN FD frames with bit-rate switch (same 8-byte payloads).
+    :param set_zero_on_start: send SET_ZERO after entering motor mode. Off by default: zeroing
+        redefines the arm's joint angles, never do it silently on a real arm.
+    :param clear_errors_on_start: send Damiao CLEAR_ERROR before entering motor mode.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        motors: Sequence[MitMotor],
+        *,
+        name: str = "can0",
+        frame_sink: FrameSink | None = None,
+        reply_flavour: ReplyFlavour = ReplyFlavour.CUBEMARS,
+        fd: bool = False,
+        set_zero_on_start: bool = False,
+        clear_errors_on_start: bool = False,
+    ) -> None:
+        if not motors:
+            raise DriveError(f"MitBus {name}: no motors")
+        self.name = name
+        self.motors: tuple[MitMotor, ...] = tuple(motors)
+        self.joint_names: tuple[str, ...] = tuple(m.name for m in self.motors)
+        self.counters = BusCounters()
+        self.reply_flavour = ReplyFlavour(reply_flavour)
+        self.fd = fd
+        self.set_zero_on_start = set_zero_on_start
+        self.clear_errors_on_start = clear_errors_on_start
+        self.send_timeout = CYCLIC_SEND_TIMEOUT
+        self._bus = bus
+        self._sink = frame_sink
+        self._check_unique()
+        damiao = self.reply_flavour is ReplyFlavour.DAMIAO
+        # Replies are routed by (arbitration id, byte0 key): all motors usually answer on id 0.
+        self._route = {(m.master_id, (m.motor_id & 0xF) if damiao else m.motor_id): i for i, m in enumerate(self.motors)}
+        self._master_ids = frozenset(m.master_id for m in self.motors)
+        n = len(self.motors)
+        self._q = np.zeros(n)
+        self._dq = np.zeros(n)
+        self._tau = np.zeros(n)
+        self._fresh = [True] * n
+        self._n_missing = 0
+        self._status = [DriveStatus(joint=m.name, node_id=m.motor_id) for m in self.motors]
+        self._engaged = False  # some motor may be in motor mode: stop() must exit it
+        self._active = False  # start() completed: torque commands accepted
+        # Pure-torque command template: bytes 0-5 and byte6's high nibble fixed (p=v=kp=kd=0),
+        # only the 12 torque bits change per cycle.
+        self._templates = [encode_command(0.0, 0.0, 0.0, 0.0, m.ranges.t_min, m.ranges) for m in self.motors]
+        for key in ("torque_clamped", "torque_nonfinite", "tx_errors", "late_replies"):
+            self.counters.extra.setdefault(key, 0)
+
+    def _check_unique(self) -> None:
+        seen_names: set[str] = set()
+        seen_ids: set[int] = set()
+        seen_keys: dict[tuple[int, int], str] = {}
+        damiao = self.reply_flavour is ReplyFlavour.DAMIAO
+        for m in self.motors:
+            if m.name in seen_names:
+                raise DriveError(f"MitBus {self.name}: joint name {m.name!r} used twice")
+            if m.motor_id in seen_ids:
+                raise DriveError(f"MitBus {self.name}: motor id 0x{m.motor_id:X} used twice ({m.name})")
+            key = (m.master_id, (m.motor_id & 0xF) if damiao else m.motor_id)
+            if key in seen_keys:
+                raise DriveError(
+                    f"MitBus {self.name}: {m.name} and {seen_keys[key]} reply on id 0x{m.master_id:X} with the same "
+                    f"Damiao id nibble 0x{key[1]:X}; give them different master ids")
+            seen_names.add(m.name)
+            seen_ids.add(m.motor_id)
+            seen_keys[key] = m.name
+
+    # ------------------------------------------------------------------ frames
+
+    def _message(self, motor: MitMotor, data: bytes) -> can.Message:
+        return can.Message(arbitration_id=motor.motor_id, data=data, is_extended_id=False,
+                           is_fd=self.fd, bitrate_switch=self.fd)
+
+    def _send(self, msg: can.Message, *, cyclic: bool) -> bool:
+        try:
+            self._bus.send(msg, timeout=self.send_timeout if cyclic else None)
+        except can.CanError as err:
+            if not cyclic:
+                raise DriveError(f"MitBus {self.name}: send to id 0x{msg.arbitration_id:03X} failed: {err}") from err
+            self.counters.extra["tx_errors"] += 1
+            return False
+        self.counters.frames_tx += 1
+        if self._sink is not None:
+            self._sink(msg, True)
+        return True
+
+    def _on_frame(self, msg: can.Message) -> None:
+        """Account for and decode one received frame; never raises for bad frames."""
+        c = self.counters
+        c.frames_rx += 1
+        if self._sink is not None:
+            self._sink(msg, False)
+        if msg.is_error_frame:
+            c.error_frames += 1
+            return
+        if msg.is_remote_frame or msg.is_extended_id or msg.arbitration_id not in self._master_ids:
+            c.unknown += 1
+            return
+        data = msg.data
+        if len(data) not in REPLY_DLCS:
+            c.malformed += 1
+            return
+        key = (data[0] & 0xF) if self.reply_flavour is ReplyFlavour.DAMIAO else data[0]
+        i = self._route.get((msg.arbitration_id, key))
+        if i is None:
+            c.unknown += 1
+            return
+        m = self.motors[i]
+        try:
+            reply = decode_reply(data, m.ranges, flavour=self.reply_flavour, can_id=msg.arbitration_id)
+        except ProtocolDecodeError:
+            c.malformed += 1
+            return
+        self._q[i] = m.joint_position(reply.position)
+        self._dq[i] = m.joint_velocity(reply.velocity)
+        self._tau[i] = m.joint_torque(reply.torque)
+        if self._fresh[i]:
+            c.extra["late_replies"] += 1  # a second reply for one command: an earlier one was late
+        else:
+            self._fresh[i] = True
+            self._n_missing -= 1
+        st = self._status[i]
+        if reply.error is not None:
+            st.last_error_code = reply.error
+            if reply_error_is_fault(reply.error, self.reply_flavour):
+                st.fault = True
+                st.fault_text = reply_error_text(reply.error, self.reply_flavour)
+                st.lifecycle = DriveLifecycle.FAULT
+                st.state = "FAULT"
+
+    def _expect_reply(self, i: int) -> None:
+        if self._fresh[i]:
+            self._fresh[i] = False
+            self._n_missing += 1
+
+    def _receive(self, deadline: float) -> int:
+        """Receive until no reply is outstanding or the deadline passes; returns outstanding count."""
+        while self._n_missing:
+            remaining = deadline - time.monotonic()
+            try:
+                msg = self._bus.recv(timeout=remaining if remaining > 0.0 else 0.0)
+            except can.CanError as err:
+                raise DriveError(f"MitBus {self.name}: receive failed: {err}") from err
+            if msg is None:
+                if remaining <= 0.0:
+                    break
+                continue
+            self._on_frame(msg)
+        return self._n_missing
+
+    def _drain(self) -> None:
+        """Process whatever is already queued (stale replies from before start)."""
+        while (msg := self._bus.recv(timeout=0.0)) is not None:
+            self._on_frame(msg)
+
+    def _special_round(self, kind: MitSpecial, deadline: float, timeout: float) -> None:
+        for i, m in enumerate(self.motors):
+            self._expect_reply(i)
+            self._send(self._message(m, special_frame(kind)), cyclic=False)
+        if self._receive(deadline):
+            missing = [f"{m.name} (id 0x{m.motor_id:X})" for i, m in enumerate(self.motors) if not self._fresh[i]]
+            for i, m in enumerate(self.motors):
+                if not self._fresh[i]:
+                    self._status[i].lifecycle = DriveLifecycle.FAULT
+                    self._status[i].state = "NO REPLY"
+            raise DriveTimeoutError(
+                f"MitBus {self.name}: no reply to {kind.name} from {', '.join(missing)} within {timeout:g} s")
+
+    # ------------------------------------------------------------------ CyclicBus
+
+    def start(self, timeout: float = DEFAULT_START_TIMEOUT) -> None:
+        """Enter motor mode on every motor and wait for each one's reply (its initial state).
+
+        :raises DriveTimeoutError: naming the motors that did not answer within ``timeout``.
+        :raises DriveFaultError: a motor's reply carries a fault code.
+        :raises DriveError: the bus refused a frame.
+        """
+        deadline = time.monotonic() + timeout
+        self._active = False
+        self._drain()
+        self._engaged = True
+        if self.clear_errors_on_start:
+            for m in self.motors:
+                self._send(self._message(m, special_frame(MitSpecial.CLEAR_ERROR)), cyclic=False)
+        for st in self._status:
+            st.fault, st.fault_text, st.last_error_code = False, "", 0
+        self._special_round(MitSpecial.ENTER_MOTOR_MODE, deadline, timeout)
+        if self.set_zero_on_start:
+            self._special_round(MitSpecial.SET_ZERO, deadline, timeout)
+        for st, m in zip(self._status, self.motors):
+            if st.fault:
+                raise DriveFaultError(f"MitBus {self.name}: {m.name} (id 0x{m.motor_id:X}) reports fault "
+                                      f"{st.last_error_code}: {st.fault_text}", node=m.motor_id, code=st.last_error_code)
+            st.lifecycle = DriveLifecycle.ACTIVE
+            st.state = "MOTOR MODE"
+        self._active = True
+
+    def begin_cycle(self) -> None:
+        """Nothing to do: MIT motors answer each command, there is no SYNC."""
+
+    def collect(self, deadline: float) -> int:
+        """Receive the replies to the previous cycle's commands (one-period delay, see module doc).
+
+        Returns how many motors are still missing a reply at ``deadline`` (also added to
+        ``counters.missing``); their feedback keeps the last value received.
+        """
+        missing = self._receive(deadline)
+        if missing:
+            self.counters.missing += missing
+        return missing
+
+    def feedback(self, position: np.ndarray, velocity: np.ndarray, torque: np.ndarray) -> None:
+        """Latest joint-side state: rad, rad/s, N·m (the reply's measured torque)."""
+        position[:] = self._q
+        velocity[:] = self._dq
+        torque[:] = self._tau
+
+    def send_torques(self, torque: Sequence[float] | np.ndarray) -> None:
+        """One pure-torque command per motor (kp = kd = 0, t_ff = τ at the motor, clamped).
+
+        :raises DriveError: not started, or wrong number of torques.
+        """
+        if not self._active:
+            raise DriveError(f"MitBus {self.name}: send_torques before start() or after stop()")
+        if len(torque) != len(self.motors):
+            raise DriveError(f"MitBus {self.name}: {len(torque)} torques for {len(self.motors)} motors")
+        extra = self.counters.extra
+        for i, m in enumerate(self.motors):
+            tau = float(torque[i])
+            if not math.isfinite(tau):
+                extra["torque_nonfinite"] += 1
+                tau = 0.0
+            t = m.motor_torque(tau)
+            r = m.ranges
+            if t < r.t_min:
+                t = r.t_min
+                extra["torque_clamped"] += 1
+            elif t > r.t_max:
+                t = r.t_max
+                extra["torque_clamped"] += 1
+            code = float_to_uint(t, r.t_min, r.t_max, T_BITS)
+            tpl = self._templates[i]
+            data = tpl[:6] + bytes(((tpl[6] & 0xF0) | (code >> 8), code & 0xFF))
+            self._expect_reply(i)
+            self._send(self._message(m, data), cyclic=True)
+
+    def statuses(self) -> list[DriveStatus]:
+        """Copies of the per-motor status (faults are latched until the next start())."""
+        return [dataclasses.replace(st) for st in self._status]
+
+    def stop(self) -> None:
+        """Zero torque, then exit motor mode on every motor. Idempotent; tries every motor.
+
+        :raises DriveError: after trying all motors, if the bus refused some frame.
+        """
+        if not self._engaged:
+            return
+        self._engaged = False
+        self._active = False
+        failures: list[str] = []
+        for m, st in zip(self.motors, self._status):
+            zero = self._message(m, encode_command(0.0, 0.0, 0.0, 0.0, 0.0, m.ranges))
+            for msg in (zero, self._message(m, special_frame(MitSpecial.EXIT_MOTOR_MODE))):
+                try:
+                    self._send(msg, cyclic=False)
+                except DriveError as err:
+                    failures.append(str(err))
+            if st.lifecycle is not DriveLifecycle.FAULT:
+                st.lifecycle = DriveLifecycle.INACTIVE
+                st.state = "REST"
+        self._fresh = [True] * len(self.motors)
+        self._n_missing = 0
+        if failures:
+            raise DriveError(f"MitBus {self.name}: stop incomplete: {'; '.join(failures)}")
