@@ -1,0 +1,220 @@
+"""`hil demo`: hub(s), plant and controller as separate processes, one scenario, one summary.
+
+Every child is started with a READY handshake and always stopped, whatever happens; the
+summary's numbers come from the recording read back, so a demo also proves the recording.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from hil.config import HilConfig
+from hil.procs import Child
+from hil.service import run_dir
+
+HUB_READY_TIMEOUT_S = 20.0
+PLANT_READY_TIMEOUT_S = 60.0
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    clock: str = "realtime"
+    duration_s: float = 10.0
+    out_dir: str | None = None
+    json_path: str | None = None
+    bus_overrides: tuple[str, ...] = ()  # "can0=socketcan:vcan0"
+    faults: tuple[str, ...] = ()
+    zenoh_listen: str | None = None
+
+
+def port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def choose_zenoh_listen(cfg: HilConfig, requested: str | None, warn: Callable[[str], None]) -> str | None:
+    """The configured endpoint, or a free loopback port if another run already holds it."""
+    if requested:
+        return requested
+    if not cfg.telemetry.enabled or cfg.telemetry.zenoh_config or not cfg.telemetry.listen:
+        return None
+    endpoint = cfg.telemetry.listen[0]
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto == "tcp" and port.isdigit() and not port_free(host.strip("[]"), int(port)):
+        alternative = f"tcp/127.0.0.1:{free_port()}"
+        warn(f"{endpoint} is in use (another hil run?): telemetry listens on {alternative} instead")
+        return alternative
+    return None
+
+
+def parse_bus_override(text: str) -> tuple[str, str, str]:
+    """'can0=socketcan:vcan0' -> ('can0', 'socketcan', 'vcan0'); 'socketcan:vcan0' applies to the first bus."""
+    name, _, rest = text.rpartition("=")
+    interface, sep, channel = rest.partition(":")
+    if not sep or not interface or not channel:
+        raise ValueError(f"--bus {text!r}: expected [BUS=]INTERFACE:CHANNEL, e.g. socketcan:vcan0 or can0=hilbus:/tmp/hub.sock")
+    return name, interface, channel
+
+
+def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[str, Any]:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    console = console or Console(stderr=True)
+    out = run_dir(cfg, opts.out_dir)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    sockets = Path(tempfile.mkdtemp(prefix="hil-", dir="/tmp"))
+    children: list[Child] = []
+    overrides: dict[str, tuple[str, str]] = {}
+    for text in opts.bus_overrides:
+        name, interface, channel = parse_bus_override(text)
+        overrides[name or cfg.buses[0].name] = (interface, channel)
+    bus_faults = [f for f in opts.faults]
+    try:
+        for b in cfg.buses:
+            interface, channel = overrides.get(b.name, (b.interface, b.channel))
+            if interface == "hilbus" and channel == "auto":
+                path = str(sockets / f"{b.name}.sock")
+                args = ["--socket", path, "--bitrate", str(b.bitrate),
+                        "--timing", "virtual" if opts.clock == "lockstep" else "realtime",
+                        "--stats-json", str(out / f"hub-{b.name}.json")]
+                if b.fd:
+                    args += ["--fd", "--data-bitrate", str(b.data_bitrate)]
+                for f in bus_faults:
+                    args += ["--fault", f]
+                hub = Child.python(f"hub {b.name}", "virtual_bus.hub", args, log_path=str(logs / f"hub-{b.name}.log"))
+                children.append(hub)
+                hub.wait_line("READY", HUB_READY_TIMEOUT_S)
+                overrides[b.name] = ("hilbus", path)
+        bus_args = [a for name, (i, c) in overrides.items() for a in ("--bus", f"{name}={i}:{c}")]
+        plant = Child.python("plant", "hil.cli", ["plant", "--config", cfg.path, "--clock", opts.clock,
+                                                  "--stats-json", str(out / "plant.json"), *bus_args],
+                             log_path=str(logs / "plant.log"))
+        children.append(plant)
+        plant.wait_line("READY", PLANT_READY_TIMEOUT_S)
+        listen = choose_zenoh_listen(cfg, opts.zenoh_listen, lambda m: console.print(f"[yellow]warning:[/] {m}"))
+        run_args = ["run", "--config", cfg.path, "--clock", opts.clock, "--duration", str(opts.duration_s),
+                    "--out", str(out), "--summary-json", str(out / "controller.json"), "--progress", *bus_args]
+        if listen:
+            run_args += ["--zenoh-listen", listen]
+        ctrl = Child.python("controller", "hil.cli", run_args, log_path=str(logs / "controller.log"))
+        children.append(ctrl)
+        total = int(round(opts.duration_s * cfg.controller.rate_hz))
+        with Progress(TextColumn(f"[bold]{cfg.robot}[/] {opts.clock}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                      TextColumn("{task.fields[status]}"), TimeRemainingColumn(), console=console, transient=True) as bar:
+            task = bar.add_task("run", total=total, status="starting drives")
+
+            def on_line(line: str) -> None:
+                if line.startswith("PROGRESS "):
+                    done = int(line.split()[1])
+                    bar.update(task, completed=done, status=f"cycle {done}")
+
+            code = ctrl.stream_lines(on_line)
+        plant.stop()
+        for c in children:
+            c.stop()
+        summary_path = out / "controller.json"
+        if not summary_path.exists():
+            raise DemoError(f"the controller exited with code {code} without a summary{_tail(ctrl)}")
+        summary = json.loads(summary_path.read_text())
+        result = demo_result(cfg, opts, out, summary)
+        result["exit_code"] = code
+        if code != 0:
+            result["error"] = summary.get("stop_detail") or _tail(ctrl).strip()
+        if opts.json_path:
+            Path(opts.json_path).write_text(json.dumps(result, indent=2))
+        return result
+    finally:
+        for c in children:
+            c.close()
+        shutil.rmtree(sockets, ignore_errors=True)
+
+
+class DemoError(Exception):
+    pass
+
+
+def _tail(child: Child) -> str:
+    lines = child.stderr_text().strip().splitlines()[-15:]
+    return (":\n    " + "\n    ".join(lines)) if lines else ""
+
+
+def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str, Any]) -> dict[str, Any]:
+    """The --json object: per-joint metrics from the recording, loop, bus, recording, telemetry."""
+    from controller.metrics import compute_metrics
+    from hil.readback import read_recording
+
+    joints: list[dict[str, Any]] = []
+    recording = summary.get("recording")
+    metrics: dict[str, Any] = {}
+    if recording and Path(recording).exists():
+        rec = read_recording(recording)
+        c = rec.cycles
+        metrics = compute_metrics(c["t"], c["e"], c["tau_cmd"], c["k"], steady_after_s=cfg.scenario.steady_after_s)
+        for i, name in enumerate(cfg.joint_names):
+            joints.append({"name": name, "rms_err_ss": metrics["rms_err_ss"][i], "max_err_ss": metrics["max_err_ss"][i],
+                           "tv_per_s": metrics["tv_per_s"][i], "K_mean_ss": metrics["K_mean_ss"][i]})
+    loop = summary["loop"]
+    bus = dict(summary["bus"])
+    hub_loads = []
+    for b in cfg.buses:
+        hub_stats = out / f"hub-{b.name}.json"
+        if hub_stats.exists():
+            stats = json.loads(hub_stats.read_text())
+            if "load" in stats:
+                hub_loads.append(stats["load"])
+    return {
+        "robot": cfg.robot,
+        "scenario": cfg.scenario.name,
+        "controller": cfg.controller.name,
+        "clock": opts.clock,
+        "joints": joints,
+        "metrics": metrics,
+        "loop": {k: loop[k] for k in ("rate_hz", "cycles", "late_us_p50", "late_us_p99", "late_us_max", "missed")}
+        | {"compute_us_p50": loop["compute_us_p50"], "missing_frames": loop["missing_frames"]},
+        "bus": {"load": bus["load"], "frames_tx": bus["frames_tx"], "frames_rx": bus["frames_rx"],
+                "hub_load": hub_loads or None},
+        "recording": recording,
+        "telemetry": summary.get("telemetry"),
+        "stop_reason": summary.get("stop_reason"),
+    }
+
+
+def print_summary(result: dict[str, Any], console: Any) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"{result['robot']} · {result['scenario']} · {result['controller']} · {result['clock']}")
+    for col in ("joint", "rms err ss [rad]", "max err ss [rad]", "TV [N·m/s]", "K mean ss"):
+        table.add_column(col, justify="right")
+    for j in result["joints"]:
+        table.add_row(j["name"], f"{j['rms_err_ss']:.4f}", f"{j['max_err_ss']:.4f}", f"{j['tv_per_s']:.2f}",
+                      f"{j['K_mean_ss']:.2f}")
+    console.print(table)
+    lp, bus = result["loop"], result["bus"]
+    console.print(f"loop   {lp['cycles']} cycles at {lp['rate_hz']:g} Hz · wake late p50 {lp['late_us_p50']:.0f} µs, "
+                  f"p99 {lp['late_us_p99']:.0f} µs, max {lp['late_us_max']:.0f} µs · missed {lp['missed']} · "
+                  f"missing frames {lp['missing_frames']} · compute p50 {lp['compute_us_p50']:.0f} µs")
+    console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
+    console.print(f"record {result['recording']}")
+    if result.get("telemetry"):
+        console.print(f"zenoh  {result['telemetry']}/**  (watch with: uv run hil monitor)")
+    if result.get("exit_code"):
+        console.print(f"[red]stopped: {result.get('stop_reason')}: {result.get('error', '')}[/]")

@@ -1,0 +1,74 @@
+"""`hil plant`: the emulated arm of a config's scenario behind emulated drives on its buses."""
+from __future__ import annotations
+
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.model import RobotModel
+from controller.trajectory import Sinusoid
+from hil.buses import close_all, device_group, group_joints, open_bus
+from hil.config import HilConfig
+from hil.scenario import Scenario
+from virtual_bus.arm import ArmPlant, ScenarioDisturbance
+from virtual_bus.emulator import EmulatedBus, Emulator
+
+
+def scenario_reference(s: Scenario) -> Sinusoid:
+    r = s.reference
+    return Sinusoid(offset=np.array(r.offset), amplitude=np.array(r.amplitude), omega=np.array(r.omega),
+                    phase=np.array(r.phase))
+
+
+def build_plant(s: Scenario) -> ArmPlant:
+    """The scenario's arm at q_d(0) + initial error, with its disturbance."""
+    model = RobotModel.from_urdf(s.plant_urdf)
+    ref0 = scenario_reference(s).at(0.0)
+    q0 = ref0.q + np.array(s.initial_error)
+    dq0 = ref0.dq + np.array(s.initial_velocity_error)
+    d = s.disturbance
+    disturbance = ScenarioDisturbance(amplitude=d.amplitude, omega0=d.omega0, omega_step=d.omega_step,
+                                      phase_step=d.phase_step, step_torque=d.step_torque,
+                                      step_time_s=d.step_time_s, n_joints=s.n_joints) if d.active else None
+    return ArmPlant(model, q0, dq0, substep_s=s.plant_substep_s, disturbance=disturbance)
+
+
+def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str | None = None) -> int:
+    """Serve the emulated drives until SIGINT/SIGTERM. `ready(text)` is called once listening."""
+    plant = build_plant(cfg.scenario)
+    groups = group_joints(cfg)
+    opened = []
+    emulated = []
+    try:
+        for g in groups:
+            bus = open_bus(g.bus)
+            opened.append(bus)
+            emulated.append(EmulatedBus(bus=bus, group=device_group(g, bus, lockstep=clock == "lockstep"),
+                                        indices=g.indices))
+        emulator = Emulator(plant, emulated, clock=clock, period_s=1.0 / cfg.controller.rate_hz)
+        previous = {sig: signal.signal(sig, lambda *_: emulator.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+        if ready is not None:
+            ready(f"READY plant {cfg.robot} {clock} " + " ".join(g.bus.name for g in groups))
+        try:
+            stats = emulator.run()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            emulator.close()
+        if stats_json:
+            Path(stats_json).write_text(json.dumps({
+                "frames": stats.frames, "triggers": stats.triggers, "plant_time_s": stats.plant_time_s,
+                "q": plant.q.tolist(), "dq": plant.dq.tolist(),
+            }, indent=2))
+        return 0
+    finally:
+        close_all(opened)
+
+
+def print_ready(text: str) -> None:
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()

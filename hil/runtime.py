@@ -1,0 +1,233 @@
+"""The controller process: read feedback -> control step -> supervisor -> send torque, every
+period, with every cycle accounted and handed to the recording/telemetry side.
+
+The loop owns time (pacing.py); drives, controller and sink are injected, so the same loop
+runs on the userspace bus, on vcan and on a real robot.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from controller.base import Measurement, Reference
+from hil.pacing import Pacer
+from hil.record import FRAME_DTYPE, FRAME_FLAG_BRS, FRAME_FLAG_ERROR, FRAME_FLAG_EXTENDED, FRAME_FLAG_FD, \
+    FRAME_FLAG_REMOTE, cycle_dtype
+from hil.stats import LatencyHistogram
+from hil.supervisor import FLAG_STOPPING, StopReason, Supervisor
+
+#: Frames one cycle can carry before the collector counts the rest as overflow
+#: (3 joints CiA 402 = 1 SYNC + 3 RPDO + 3 TPDO1 + 0.3 TPDO2; a babbling node adds more).
+MAX_FRAMES_PER_CYCLE = 256
+
+
+class FrameCollector:
+    """FrameSink for the drives: copies each frame into a preallocated per-cycle buffer."""
+
+    def __init__(self, bus_index: int, shared: "FrameBuffer") -> None:
+        self.bus_index = bus_index
+        self.shared = shared
+
+    def __call__(self, msg: Any, tx: bool) -> None:
+        self.shared.add(self.bus_index, msg, tx)
+
+
+class FrameBuffer:
+    def __init__(self, capacity: int = MAX_FRAMES_PER_CYCLE) -> None:
+        self.rows = np.zeros(capacity, dtype=FRAME_DTYPE)
+        self.count = 0
+        self.overflow = 0
+        self.cycle = 0
+        self.tx_total = 0
+        self.rx_total = 0
+        self.bits_total = 0
+        self._bits: Callable[[Any], int] | None = None
+
+    def use_bit_counter(self, bits: Callable[[Any], int]) -> None:
+        self._bits = bits
+
+    def add(self, bus_index: int, msg: Any, tx: bool) -> None:
+        if tx:
+            self.tx_total += 1
+        else:
+            self.rx_total += 1
+        if self._bits is not None:
+            self.bits_total += self._bits(msg)
+        if self.count >= self.rows.size:
+            self.overflow += 1
+            return
+        row = self.rows[self.count]
+        stamp = msg.timestamp
+        row["stamp_ns"] = int(stamp * 1e9) if stamp else time.time_ns()
+        row["cycle"] = self.cycle
+        row["bus"] = bus_index
+        row["tx"] = tx
+        flags = 0
+        if msg.is_extended_id:
+            flags |= FRAME_FLAG_EXTENDED
+        if msg.is_fd:
+            flags |= FRAME_FLAG_FD
+        if msg.bitrate_switch:
+            flags |= FRAME_FLAG_BRS
+        if msg.is_error_frame:
+            flags |= FRAME_FLAG_ERROR
+        if msg.is_remote_frame:
+            flags |= FRAME_FLAG_REMOTE
+        row["flags"] = flags
+        data = msg.data
+        n = len(data)
+        row["dlc"] = n
+        row["can_id"] = msg.arbitration_id
+        if n:
+            row["data"][:n] = np.frombuffer(bytes(data), dtype=np.uint8)
+        self.count += 1
+
+    def reset(self, cycle: int) -> None:
+        self.count = 0
+        self.cycle = cycle
+
+
+@dataclass(frozen=True)
+class JointMap:
+    """Which slice of the arm's joint vector each CyclicBus owns."""
+
+    indices: tuple[tuple[int, ...], ...]
+
+
+@dataclass
+class LoopResult:
+    cycles: int = 0
+    missed_deadlines: int = 0
+    missing_frames: int = 0
+    late: LatencyHistogram = field(default_factory=LatencyHistogram)
+    compute: LatencyHistogram = field(default_factory=LatencyHistogram)
+    io: LatencyHistogram = field(default_factory=LatencyHistogram)
+    stop_reason: StopReason = StopReason.NONE
+    stop_detail: str = ""
+    interrupted: bool = False
+    frames_overflow: int = 0
+    elapsed_s: float = 0.0
+
+
+class ControlLoop:
+    def __init__(self, *, buses: Sequence[Any], joint_map: JointMap, controller: Any, reference: Callable[[float], Reference],
+                 supervisor: Supervisor, pacer: Pacer, sink: Any, frames: FrameBuffer, n_joints: int,
+                 collect_timeout_s: float, lockstep: bool,
+                 progress: Callable[[int, int], None] | None = None) -> None:
+        self.buses = list(buses)
+        self.map = joint_map
+        self.controller = controller
+        self.reference = reference
+        self.supervisor = supervisor
+        self.pacer = pacer
+        self.sink = sink
+        self.frames = frames
+        self.n = n_joints
+        self.collect_timeout_s = collect_timeout_s
+        self.lockstep = lockstep
+        self.progress = progress
+        self.stop_requested = False
+        # preallocated per-cycle buffers: nothing below allocates per cycle but numpy temporaries
+        self.q = np.zeros(n_joints)
+        self.dq = np.zeros(n_joints)
+        self.tau_meas = np.full(n_joints, np.nan)
+        self.tau_cmd = np.zeros(n_joints)
+        self._parts = [(np.zeros(len(ix)), np.zeros(len(ix)), np.zeros(len(ix)), np.array(ix)) for ix in joint_map.indices]
+        self.record = np.zeros(1, dtype=cycle_dtype(n_joints))
+
+    def request_stop(self) -> None:
+        self.stop_requested = True
+
+    def _gather(self) -> None:
+        for bus, (q, dq, tau, ix) in zip(self.buses, self._parts):
+            bus.feedback(q, dq, tau)
+            self.q[ix] = q
+            self.dq[ix] = dq
+            self.tau_meas[ix] = tau
+
+    def _send(self, tau: np.ndarray) -> None:
+        for bus, (_, _, _, ix) in zip(self.buses, self._parts):
+            bus.send_torques(tau[ix])
+
+    def run(self, n_cycles: int | None) -> LoopResult:
+        """Run until n_cycles (None: until stopped), a stop request or a supervisor stop."""
+        res = LoopResult()
+        dt = self.pacer.period_ns / 1e9
+        state = self.controller.initial_state()
+        rec = self.record[0]
+        period_ns = self.pacer.period_ns
+        started = time.monotonic()
+        self.pacer.start()
+        k = 0
+        progress_every = max(1, int(0.1 / dt))
+        while not self.stop_requested and (n_cycles is None or k < n_cycles):
+            late = self.pacer.wait(k)
+            t_io0 = time.monotonic_ns()
+            self.frames.reset(k)
+            for bus in self.buses:
+                bus.begin_cycle()
+            io_deadline = time.monotonic() + (self.collect_timeout_s if self.lockstep
+                                               else max(0.0, 0.6 * dt - late / 1e9))
+            missing = 0
+            for bus in self.buses:
+                missing += bus.collect(io_deadline)
+            self._gather()
+            t_c0 = time.monotonic_ns()
+            t = self.pacer.loop_time(k)
+            ref = self.reference(t)
+            reason = self.supervisor.check_feedback(self.q, self.dq, missing)
+            tau_ctrl, state = self.controller.step(state, Measurement(self.q.copy(), self.dq.copy()), ref, dt)
+            flags = self.supervisor.limit_torque(tau_ctrl, self.tau_cmd)
+            if reason is not StopReason.NONE or self.supervisor.reason is not StopReason.NONE:
+                self.tau_cmd[:] = 0.0
+                flags |= FLAG_STOPPING
+            t_c1 = time.monotonic_ns()
+            self._send(self.tau_cmd)
+            t_end = time.monotonic_ns()
+            compute_ns = t_c1 - t_c0
+            io_ns = (t_c0 - t_io0) + (t_end - t_c1)
+            overrun = (not self.lockstep) and (t_end > self.pacer.deadline_ns(k) + period_ns)
+            rec["seq"] = k
+            rec["stamp_ns"] = self.pacer.stamp_ns(k)
+            rec["t"] = t
+            rec["late_ns"] = late
+            rec["io_ns"] = io_ns
+            rec["compute_ns"] = compute_ns
+            rec["missing"] = missing
+            rec["overrun"] = overrun
+            rec["flags"] = flags
+            rec["q"] = self.q
+            rec["dq"] = self.dq
+            rec["tau_meas"] = self.tau_meas
+            rec["q_d"] = ref.q
+            rec["dq_d"] = ref.dq
+            rec["ddq_d"] = ref.ddq
+            rec["e"] = state.e
+            rec["s"] = state.s
+            rec["k"] = state.k
+            rec["integral"] = state.integral
+            rec["tau_ctrl"] = tau_ctrl
+            rec["tau_cmd"] = self.tau_cmd
+            self.sink.submit_cycle(rec)
+            if self.frames.count:
+                self.sink.submit_frames(self.frames.rows, self.frames.count)
+            res.late.add(late)
+            res.compute.add(compute_ns)
+            res.io.add(io_ns)
+            res.missing_frames += missing
+            res.missed_deadlines += int(overrun or late > period_ns)
+            k += 1
+            if self.progress is not None and k % progress_every == 0:
+                self.progress(k, n_cycles or 0)
+            if self.supervisor.reason is not StopReason.NONE:
+                break
+        res.cycles = k
+        res.stop_reason = self.supervisor.reason
+        res.stop_detail = self.supervisor.detail
+        res.interrupted = self.stop_requested
+        res.frames_overflow = self.frames.overflow
+        res.elapsed_s = time.monotonic() - started
+        return res

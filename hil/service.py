@@ -1,0 +1,207 @@
+"""`hil run`: the controller process. Builds the model, the controller, the drives, the
+recording and the telemetry from a config, runs the loop, and stops safely on every exit path.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from controller.model import RobotModel
+from controller.registry import make_controller, params_dict
+from drivers.errors import DriveError
+from hil import keys
+from hil.buses import close_all, group_joints, host_cyclic_bus, open_bus
+from hil.config import HilConfig
+from hil.errors import HilError
+from hil.pacing import make_pacer, prepare_realtime
+from hil.plant_main import scenario_reference
+from hil.runtime import ControlLoop, FrameBuffer, FrameCollector, JointMap, LoopResult
+from hil.supervisor import JointLimits, StopReason, Supervisor
+from virtual_bus.timing import frame_bits
+
+#: How long a lockstep cycle waits for the plant's frames before counting them missing.
+LOCKSTEP_COLLECT_TIMEOUT_S = 1.0
+#: Exit code when a SIGINT/SIGTERM ended the run (the stop itself was clean).
+EXIT_INTERRUPTED = 0
+EXIT_START_FAILED = 4
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    clock: str = "realtime"
+    duration_s: float | None = None
+    out_dir: str | None = None
+    summary_json: str | None = None
+    zenoh_listen: tuple[str, ...] | None = None
+    progress: Callable[[int, int], None] | None = None
+    realtime_priority: int = 0
+    cpu: int | None = None
+
+
+def build_controller(cfg: HilConfig) -> Any:
+    s = cfg.scenario
+    model = RobotModel.from_urdf(s.model_urdf, mass_scale=s.model_mass_scale)
+    if tuple(model.joint_names) != cfg.joint_names:
+        raise HilError(f"{cfg.path}: joint names {list(cfg.joint_names)} do not match the URDF's "
+                       f"{list(model.joint_names)} ({s.model_urdf})")
+    return make_controller(cfg.controller.name, model, 1.0 / cfg.controller.rate_hz, cfg.controller.params)
+
+
+def make_supervisor(cfg: HilConfig) -> Supervisor:
+    j = cfg.joints
+    limits = JointLimits(torque=np.array([x.torque_limit for x in j]), velocity=np.array([x.velocity_limit for x in j]),
+                         position_min=np.array([x.position_min for x in j]),
+                         position_max=np.array([x.position_max for x in j]))
+    return Supervisor(limits, missing_frame_limit=cfg.safety.missing_frame_limit, joint_names=cfg.joint_names)
+
+
+def run_dir(cfg: HilConfig, out_dir: str | None) -> Path:
+    if out_dir:
+        path = Path(out_dir)
+    else:
+        path = Path(cfg.recording.dir) / f"{time.strftime('%Y%m%d-%H%M%S')}-{cfg.robot}"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def run_service(cfg: HilConfig, opts: RunOptions) -> int:
+    """Run the controller; returns the process exit code (0, or a StopReason value on a fault)."""
+    from hil.recording import McapRecorder
+    from hil.sink import RecordSink
+
+    controller = build_controller(cfg)
+    reference = scenario_reference(cfg.scenario).at
+    rate = cfg.controller.rate_hz
+    n_cycles = None if opts.duration_s is None else int(round(opts.duration_s * rate))
+    out = run_dir(cfg, opts.out_dir)
+    mcap_path = out / "run.mcap"
+    metadata = {"robot": cfg.robot, "config": str(Path(cfg.path).resolve()), "scenario": cfg.scenario.name,
+                "controller": cfg.controller.name, "clock": opts.clock, "rate_hz": str(rate),
+                "params": json.dumps(params_dict(controller))}
+    recorder = McapRecorder(str(mcap_path), robot=cfg.robot, joint_names=list(cfg.joint_names),
+                            bus_names=[b.name for b in cfg.buses], metadata=metadata) if cfg.recording.enabled else None
+    session = telemetry = None
+    if cfg.telemetry.enabled:
+        import zenoh
+
+        from hil.telemetry import TelemetryPublisher
+        from hil.zenoh_config import make_zenoh_config
+
+        listen = list(opts.zenoh_listen) if opts.zenoh_listen is not None else list(cfg.telemetry.listen)
+        zconf = make_zenoh_config(listen=listen or None, connect=list(cfg.telemetry.connect) or None,
+                                  config_file=cfg.telemetry.zenoh_config or None)
+        session = zenoh.open(zconf)
+        telemetry = TelemetryPublisher(session, cfg.robot, cfg.joint_names, decimation=cfg.telemetry.decimation,
+                                       bus_names=[b.name for b in cfg.buses])
+    sink = RecordSink(len(cfg.joints), recorder=recorder, telemetry=telemetry)
+    frames = FrameBuffer()
+    frames.use_bit_counter(frame_bits)
+    groups = group_joints(cfg)
+    buses: list[Any] = []
+    cyclic: list[Any] = []
+    result = LoopResult()
+    exit_code = 0
+    started = False
+    try:
+        for g in groups:
+            bus = open_bus(g.bus)
+            buses.append(bus)
+            cyclic.append(host_cyclic_bus(g, bus, FrameCollector(g.bus_index, frames)))
+        sink.event("info", "start", f"starting {len(cyclic)} bus(es), {len(cfg.joints)} joints, "
+                   f"{cfg.controller.name} at {rate:g} Hz, clock {opts.clock}", time.time_ns())
+        try:
+            for c in cyclic:
+                c.start()
+        except DriveError as err:
+            sink.event("error", "start", f"drive start-up failed: {err}", time.time_ns())
+            raise
+        started = True
+        warnings = prepare_realtime(priority=opts.realtime_priority, cpu=opts.cpu) if opts.clock == "realtime" else []
+        for w in warnings:
+            sink.event("warning", "realtime", w, time.time_ns())
+        loop = ControlLoop(buses=cyclic, joint_map=JointMap(tuple(g.indices for g in groups)), controller=controller,
+                           reference=reference, supervisor=make_supervisor(cfg), pacer=make_pacer(opts.clock, 1.0 / rate),
+                           sink=sink, frames=frames, n_joints=len(cfg.joints),
+                           collect_timeout_s=LOCKSTEP_COLLECT_TIMEOUT_S, lockstep=opts.clock == "lockstep",
+                           progress=opts.progress)
+        previous = {sig: signal.signal(sig, lambda *_: loop.request_stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            result = loop.run(n_cycles)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        if result.stop_reason is not StopReason.NONE:
+            sink.event("error", "supervisor", f"safety stop: {result.stop_reason.name}: {result.stop_detail}",
+                       time.time_ns())
+            exit_code = int(result.stop_reason)
+        elif result.interrupted:
+            sink.event("info", "stop", "stopped by signal", time.time_ns())
+            exit_code = EXIT_INTERRUPTED
+    except DriveError as err:
+        exit_code = EXIT_START_FAILED if not started else int(StopReason.DRIVE_FAULT)
+        sink.event("error", "drive", str(err), time.time_ns())
+        raise HilError(str(err)) from err
+    finally:
+        for c in cyclic:
+            try:
+                c.stop()
+            except Exception as err:  # noqa: BLE001 - keep stopping the others, and say so
+                sink.event("error", "stop", f"bus {c.name}: stop failed: {err}", time.time_ns())
+        statuses = [s for c in cyclic for s in c.statuses()]
+        counters = {c.name: vars(c.counters).copy() for c in cyclic}
+        sink.event("info", "finish", f"{result.cycles} cycles", time.time_ns())
+        sink_stats = sink.close()
+        if telemetry is not None:
+            telemetry.close()
+        if session is not None:
+            session.close()
+        close_all(buses)
+        summary = loop_summary(cfg, opts, result, frames, counters, statuses, sink_stats,
+                               str(mcap_path) if recorder else None, exit_code)
+        if opts.summary_json:
+            Path(opts.summary_json).write_text(json.dumps(summary, indent=2))
+    return exit_code
+
+
+def loop_summary(cfg: HilConfig, opts: RunOptions, res: LoopResult, frames: FrameBuffer, counters: dict[str, Any],
+                 statuses: list[Any], sink_stats: Any, recording: str | None, exit_code: int) -> dict[str, Any]:
+    rate = cfg.controller.rate_hz
+    sim_time = res.cycles / rate
+    bus_time = frames.bits_total / max(1, cfg.buses[0].bitrate)
+    return {
+        "exit_code": exit_code,
+        "stop_reason": res.stop_reason.name,
+        "stop_detail": res.stop_detail,
+        "loop": {
+            "rate_hz": rate,
+            "cycles": res.cycles,
+            "elapsed_s": res.elapsed_s,
+            "late_us_p50": res.late.percentile_us(50),
+            "late_us_p99": res.late.percentile_us(99),
+            "late_us_max": res.late.max_ns / 1000.0,
+            "compute_us_p50": res.compute.percentile_us(50),
+            "compute_us_p99": res.compute.percentile_us(99),
+            "io_us_p50": res.io.percentile_us(50),
+            "io_us_p99": res.io.percentile_us(99),
+            "missed": res.missed_deadlines,
+            "missing_frames": res.missing_frames,
+        },
+        "bus": {
+            # load as the controller saw it: bit time of every frame on the wire / run time
+            "load": bus_time / max(sim_time, 1e-9) / max(1, len(cfg.buses)),
+            "frames_tx": frames.tx_total,
+            "frames_rx": frames.rx_total,
+            "counters": counters,
+        },
+        "drives": [{"joint": s.joint, "node_id": s.node_id, "state": s.state, "fault": s.fault,
+                    "fault_text": s.fault_text} for s in statuses],
+        "recording": recording,
+        "recording_stats": sink_stats if isinstance(sink_stats, dict) else getattr(sink_stats, "__dict__", None),
+        "telemetry": keys.prefix(cfg.robot) if cfg.telemetry.enabled else None,
+    }

@@ -1,0 +1,39 @@
+"""Streaming loop statistics without per-cycle allocation: a fixed-bin lateness histogram."""
+from __future__ import annotations
+
+import numpy as np
+
+
+class LatencyHistogram:
+    """1 µs bins up to `max_us`, one overflow bin; percentiles without keeping every sample."""
+
+    def __init__(self, max_us: int = 20_000) -> None:
+        self.counts = np.zeros(max_us + 2, dtype=np.int64)
+        self.max_ns = 0
+        self.total = 0
+
+    def add(self, value_ns: int) -> None:
+        us = value_ns // 1000
+        if us < 0:
+            us = 0
+        elif us >= self.counts.size - 1:
+            us = self.counts.size - 1
+        self.counts[us] += 1
+        self.total += 1
+        if value_ns > self.max_ns:
+            self.max_ns = value_ns
+
+    def percentile_us(self, q: float) -> float:
+        if self.total == 0:
+            return 0.0
+        target = q / 100.0 * self.total
+        index = int(np.searchsorted(np.cumsum(self.counts), target, side="left"))
+        return float(min(index, self.counts.size - 1))
+
+    def summary(self) -> dict[str, float]:
+        return {
+            "p50": self.percentile_us(50),
+            "p99": self.percentile_us(99),
+            "p999": self.percentile_us(99.9),
+            "max": self.max_ns / 1000.0,
+        }

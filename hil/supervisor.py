@@ -1,0 +1,87 @@
+"""Safety checks between the controller and the drives: limits, NaN guard, lost feedback.
+
+Pure logic: it is told the measured state and the requested torque and answers with the
+torque to send and, if the robot must stop, why. The runtime carries out the stop.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+FLAG_SOFT_START = 0x01
+FLAG_TORQUE_LIMITED = 0x02
+FLAG_STOPPING = 0x04
+
+
+class StopReason(enum.IntEnum):
+    """Why the supervisor stopped the robot; the value is the process exit code."""
+
+    NONE = 0
+    NON_FINITE = 10
+    POSITION_LIMIT = 11
+    VELOCITY_LIMIT = 12
+    FEEDBACK_LOST = 13
+    DRIVE_FAULT = 14
+    BUS_ERROR = 15
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    torque: np.ndarray
+    velocity: np.ndarray
+    position_min: np.ndarray
+    position_max: np.ndarray
+
+
+class Supervisor:
+    def __init__(self, limits: JointLimits, *, missing_frame_limit: int, joint_names: tuple[str, ...]) -> None:
+        self.limits = limits
+        self.missing_frame_limit = missing_frame_limit
+        self.joint_names = joint_names
+        self._missing_streak = 0
+        self.reason = StopReason.NONE
+        self.detail = ""
+        self.torque_limited_cycles = 0
+
+    def _stop(self, reason: StopReason, detail: str) -> StopReason:
+        if self.reason is StopReason.NONE:
+            self.reason, self.detail = reason, detail
+        return self.reason
+
+    def check_feedback(self, q: np.ndarray, dq: np.ndarray, missing: int) -> StopReason:
+        """Called every cycle after the feedback arrived (or did not)."""
+        self._missing_streak = self._missing_streak + 1 if missing else 0
+        if self._missing_streak >= self.missing_frame_limit:
+            return self._stop(StopReason.FEEDBACK_LOST,
+                              f"no feedback from {missing} joint(s) for {self._missing_streak} consecutive cycles")
+        if not (np.isfinite(q).all() and np.isfinite(dq).all()):
+            return self._stop(StopReason.NON_FINITE, "non-finite joint feedback")
+        lo, hi = self.limits.position_min, self.limits.position_max
+        out = (q < lo) | (q > hi)
+        if out.any():
+            i = int(np.argmax(out))
+            return self._stop(StopReason.POSITION_LIMIT,
+                              f"{self.joint_names[i]} at {q[i]:.3f} rad outside [{lo[i]}, {hi[i]}]")
+        fast = np.abs(dq) > self.limits.velocity
+        if fast.any():
+            i = int(np.argmax(fast))
+            return self._stop(StopReason.VELOCITY_LIMIT,
+                              f"{self.joint_names[i]} at {dq[i]:.3f} rad/s beyond ±{self.limits.velocity[i]}")
+        return StopReason.NONE
+
+    def limit_torque(self, requested: np.ndarray, out: np.ndarray) -> int:
+        """Write the torque to send into `out`; returns supervisor flags for the record."""
+        if not np.isfinite(requested).all():
+            out[:] = 0.0
+            self._stop(StopReason.NON_FINITE, "controller produced a non-finite torque")
+            return FLAG_STOPPING
+        np.clip(requested, -self.limits.torque, self.limits.torque, out=out)
+        if (out != requested).any():
+            self.torque_limited_cycles += 1
+            return FLAG_TORQUE_LIMITED
+        return 0
+
+    def drive_fault(self, detail: str) -> StopReason:
+        return self._stop(StopReason.DRIVE_FAULT, detail)

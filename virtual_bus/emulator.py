@@ -1,0 +1,174 @@
+"""The plant emulator's event loop: arm dynamics behind emulated drives on one or more buses.
+
+Two clocks (DESIGN.md §2): `realtime` integrates the arm to wall-clock time at every cycle
+trigger (SYNC for CiA 402, a complete command round for MIT) and before every torque change;
+`lockstep` advances exactly one period per trigger, so a run is deterministic and as fast
+as the controller. The arm is held (brakes on) until the controller starts cycling.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import can
+import numpy as np
+
+from virtual_bus.arm import ArmPlant
+from virtual_bus.errors import VirtualBusError
+
+CLOCKS = ("realtime", "lockstep")
+
+
+class EmulatorError(VirtualBusError):
+    """The emulator cannot run (bad clock, a bus that went away)."""
+
+
+@dataclass
+class EmulatedBus:
+    """One bus with the device group on it and which arm joints that group drives."""
+
+    bus: can.BusABC
+    group: Any  # Cia402DeviceGroup | MitDeviceGroup: handle, is_sync, torques, set_state, on_sync, poll, close
+    indices: tuple[int, ...]
+
+
+@dataclass
+class EmulatorStats:
+    frames: int = 0
+    triggers: int = 0
+    plant_time_s: float = 0.0
+    errors: list[str] = field(default_factory=list)
+
+
+class Emulator:
+    def __init__(self, plant: ArmPlant, buses: Sequence[EmulatedBus], *, clock: str, period_s: float,
+                 on_trigger: Callable[[float], None] | None = None) -> None:
+        if clock not in CLOCKS:
+            raise EmulatorError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        self.plant = plant
+        self.buses = list(buses)
+        self.clock = clock
+        self.period_s = period_s
+        self.on_trigger = on_trigger
+        self.stats = EmulatorStats()
+        self._stop = threading.Event()
+        self._tau = np.zeros(plant.q.size)
+        self._released = False  # brakes released at the first cycle trigger
+        self._t0 = 0.0
+        sync_buses = [eb for eb in self.buses if _uses_sync(eb)]
+        #: the bus whose SYNC marks the cycle; None when no bus uses SYNC (MIT rounds do)
+        self._primary: EmulatedBus | None = sync_buses[0] if sync_buses else None
+        self._publish_state()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # -- physics ---------------------------------------------------------------------------
+    def _torques(self) -> np.ndarray:
+        for eb in self.buses:
+            self._tau[list(eb.indices)] = eb.group.torques()
+        return self._tau
+
+    def _publish_state(self) -> None:
+        q, dq = self.plant.q, self.plant.dq
+        for eb in self.buses:
+            ix = list(eb.indices)
+            eb.group.set_state(q[ix], dq[ix])
+
+    def _advance_realtime(self, now: float) -> None:
+        if not self._released:
+            return
+        target = now - self._t0
+        if target > self.plant.t:
+            self.plant.advance_to(target, self._torques().copy())
+
+    def _trigger(self, now: float) -> None:
+        """A cycle boundary: the arm moves on, then the drives sample it."""
+        if not self._released:
+            self._released = True
+            self._t0 = now
+        elif self.clock == "lockstep":
+            self.plant.advance(self._torques().copy(), self.period_s)
+        else:
+            self._advance_realtime(now)
+        self.stats.triggers += 1
+        self.stats.plant_time_s = self.plant.t
+        self._publish_state()
+        if self.on_trigger is not None:
+            self.on_trigger(self.plant.t)
+
+    # -- frames ----------------------------------------------------------------------------
+    def handle(self, eb: EmulatedBus, msg: can.Message, now: float) -> None:
+        self.stats.frames += 1
+        if eb.group.is_sync(msg):
+            # with several SYNC buses, the first one's SYNC is the cycle boundary; the others
+            # only make their drives sample the (already advanced) arm
+            if eb is self._primary:
+                self._trigger(now)
+            eb.group.on_sync(now)
+            return
+        if self.clock == "realtime":
+            self._advance_realtime(now)
+            self._publish_state()
+        round_complete = eb.group.handle(msg, now)
+        if round_complete and self._primary is None:
+            self._trigger(now)
+
+    def run(self) -> EmulatorStats:
+        """Serve frames until stop(); one bus is read directly, several through reader threads."""
+        next_poll = 0.0
+        if len(self.buses) == 1:
+            eb = self.buses[0]
+            while not self._stop.is_set():
+                now = time.monotonic()
+                timeout = max(0.0, min(0.05, next_poll - now)) if next_poll else 0.05
+                try:
+                    msg = eb.bus.recv(timeout)
+                except can.CanError as err:
+                    raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
+                now = time.monotonic()
+                if msg is not None:
+                    self.handle(eb, msg, now)
+                if now >= next_poll:
+                    next_poll = min(b.group.poll(now) for b in self.buses)
+            return self.stats
+        inbox: queue.SimpleQueue[tuple[EmulatedBus, can.Message | Exception]] = queue.SimpleQueue()
+        readers = [threading.Thread(target=self._reader, args=(eb, inbox), daemon=True) for eb in self.buses]
+        for r in readers:
+            r.start()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            try:
+                eb, item = inbox.get(timeout=max(0.0, min(0.05, next_poll - now)) if next_poll else 0.05)
+            except queue.Empty:
+                item = None
+            now = time.monotonic()
+            if isinstance(item, Exception):
+                raise EmulatorError(f"bus {eb.bus.channel_info}: {item}") from item
+            if item is not None:
+                self.handle(eb, item, now)
+            if now >= next_poll:
+                next_poll = min(b.group.poll(now) for b in self.buses)
+        return self.stats
+
+    def _reader(self, eb: EmulatedBus, inbox: "queue.SimpleQueue[Any]") -> None:
+        while not self._stop.is_set():
+            try:
+                msg = eb.bus.recv(0.05)
+            except Exception as err:  # noqa: BLE001 - handed to the main thread, which raises it
+                inbox.put((eb, err))
+                return
+            if msg is not None:
+                inbox.put((eb, msg))
+
+    def close(self) -> None:
+        for eb in self.buses:
+            eb.group.close()
+
+
+def _uses_sync(eb: EmulatedBus) -> bool:
+    """True for groups whose cycle is triggered by SYNC (CiA 402), False for MIT."""
+    return bool(eb.group.is_sync(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)))
