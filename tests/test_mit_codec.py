@@ -24,7 +24,15 @@ from drivers.mit.codec import (
     special_frame,
     uint_to_float,
 )
-from drivers.mit.models import MitMotor, UnknownMotorModelError, load_models, model, resolve_ranges
+from drivers.mit.models import (
+    MitMotor,
+    UnknownMotorModelError,
+    load_models,
+    model,
+    ranges_for_model,
+    reply_flavour_for_model,
+    resolve_ranges,
+)
 
 AK80_9 = MitRanges.symmetric(12.5, 50.0, 18.0)  # kp 0..500, kd 0..5
 
@@ -238,6 +246,8 @@ def test_models_table() -> None:
     assert models["AK80-64"].ranges.t_max == 144.0
     assert all(m.source for m in models.values())
     assert model("ak80-9").name == "AK80-9"
+    assert ranges_for_model("DM8009") == MitRanges.symmetric(12.5, 25.0, 54.0)
+    assert reply_flavour_for_model("AK60-6") is ReplyFlavour.CUBEMARS
 
 
 def test_unknown_model_lists_known() -> None:

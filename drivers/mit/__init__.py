@@ -18,11 +18,11 @@ from drivers.mit.codec import (
     uint_to_float,
 )
 from drivers.mit.drive import MitBus
-from drivers.mit.models import MitMotor, MotorModel, UnknownMotorModelError, load_models, model, resolve_ranges
+from drivers.mit.models import MitMotor, MotorModel, UnknownMotorModelError, load_models, model, ranges_for_model, reply_flavour_for_model, resolve_ranges
 
 __all__ = [
     "Clamped", "MitBus", "MitCommand", "MitEncodeError", "MitMotor", "MitRanges", "MitReply", "MitSpecial",
     "MotorModel", "ReplyFlavour", "UnknownMotorModelError", "classify", "decode_command", "decode_reply",
     "encode_command", "encode_command_checked", "encode_reply", "float_to_uint", "load_models", "model",
-    "resolve_ranges", "special_frame", "uint_to_float",
+    "ranges_for_model", "reply_flavour_for_model", "resolve_ranges", "special_frame", "uint_to_float",
 ]

@@ -107,6 +107,16 @@ def model(name: str, *, path: Path | str | None = None) -> MotorModel:
     raise UnknownMotorModelError(f"unknown MIT motor model {name!r}; known: {', '.join(sorted(models))}")
 
 
+def ranges_for_model(name: str, *, path: Path | str | None = None) -> MitRanges:
+    """The ranges of a model of the table (see ``model``)."""
+    return model(name, path=path).ranges
+
+
+def reply_flavour_for_model(name: str, *, path: Path | str | None = None) -> ReplyFlavour:
+    """How a model's replies lay out bytes 0/6/7 (pass it to MitBus / MitDeviceGroup)."""
+    return model(name, path=path).reply_flavour
+
+
 def resolve_ranges(
     model_name: str | None = None, explicit: Mapping[str, Any] | None = None, *, path: Path | str | None = None
 ) -> MitRanges:
