@@ -209,8 +209,11 @@ class MitBus:
 
     def _drain(self) -> None:
         """Process whatever is already queued (stale replies from before start)."""
-        while (msg := self._bus.recv(timeout=0.0)) is not None:
-            self._on_frame(msg)
+        try:
+            while (msg := self._bus.recv(timeout=0.0)) is not None:
+                self._on_frame(msg)
+        except can.CanError as err:
+            raise DriveError(f"MitBus {self.name}: receive failed: {err}") from err
 
     def _special_round(self, kind: MitSpecial, deadline: float, timeout: float) -> None:
         for i, m in enumerate(self.motors):
@@ -262,6 +265,8 @@ class MitBus:
 
         Returns how many motors are still missing a reply at ``deadline`` (also added to
         ``counters.missing``); their feedback keeps the last value received.
+
+        :raises DriveError: only if the bus itself fails (bad frames are counted, not raised).
         """
         missing = self._receive(deadline)
         if missing:
