@@ -130,7 +130,7 @@ def _extensions() -> list:
     found = []
     import importlib
 
-    for module in ("hil.cli_study", "hil.cli_tools"):
+    for module in ("hil.cli_study", "hil.cli_tools", "hil.cli_bench", "hil.cli_replay"):
         try:
             found.append(importlib.import_module(module).register)
         except ModuleNotFoundError as err:
