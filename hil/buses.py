@@ -78,6 +78,17 @@ def mit_motors(group: BusGroup) -> list[Any]:
             for j in group.joints]
 
 
+def mit_flavour(group: BusGroup) -> Any:
+    """Reply layout of the bus's motors (Damiao and CubeMars differ in byte 0); one per bus."""
+    from drivers.mit.models import reply_flavour_for_model
+
+    flavours = {reply_flavour_for_model(j.motor_model) for j in group.joints}
+    if len(flavours) > 1:
+        raise HilError(f"bus {group.bus.name}: motors of different reply flavours {sorted(f.name for f in flavours)}; "
+                       "put CubeMars and Damiao motors on separate buses")
+    return flavours.pop()
+
+
 def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any) -> Any:
     """The host side (drivers.base.CyclicBus) of one bus group."""
     if group.protocol == "cia402":
@@ -86,7 +97,8 @@ def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any) -> Any:
         return Cia402Bus(bus, cia402_joints(group), name=group.bus.name, frame_sink=frame_sink)
     from drivers.mit.drive import MitBus
 
-    return MitBus(bus, mit_motors(group), name=group.bus.name, frame_sink=frame_sink, fd=group.bus.fd)
+    return MitBus(bus, mit_motors(group), name=group.bus.name, frame_sink=frame_sink, fd=group.bus.fd,
+                  reply_flavour=mit_flavour(group))
 
 
 def device_group(group: BusGroup, bus: can.BusABC, *, lockstep: bool) -> Any:
@@ -95,9 +107,12 @@ def device_group(group: BusGroup, bus: can.BusABC, *, lockstep: bool) -> Any:
         from virtual_bus.cia402_device import Cia402DeviceGroup
 
         return Cia402DeviceGroup(bus, cia402_joints(group))
+    from drivers.mit.codec import ReplyFlavour
     from virtual_bus.mit_device import MitDeviceGroup
 
-    return MitDeviceGroup(bus, mit_motors(group), lockstep=lockstep)
+    flavour = mit_flavour(group)
+    return MitDeviceGroup(bus, mit_motors(group), lockstep=lockstep, reply_flavour=flavour,
+                          reply_length=8 if flavour is ReplyFlavour.DAMIAO else 6)
 
 
 def close_all(buses: Sequence[can.BusABC]) -> None:
