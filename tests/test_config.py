@@ -1,0 +1,88 @@
+"""Config errors name the file, the field and the allowed range; good configs load."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hil.config import load_config
+from hil.errors import ConfigError
+from hil.scenario import load_scenario
+from tests.conftest import CONFIGS
+
+BASE = (CONFIGS / "arm3dof.toml").read_text()
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "robot.toml"
+    # the shipped config refers to its scenario relative to configs/
+    path.write_text(text.replace('scenario = "scenarios/arm3dof.toml"', f'scenario = "{CONFIGS}/scenarios/arm3dof.toml"'))
+    return path
+
+
+def test_shipped_config_loads() -> None:
+    cfg = load_config(CONFIGS / "arm3dof.toml")
+    assert cfg.robot == "arm3dof"
+    assert cfg.joint_names == ("joint1", "joint2", "joint3")
+    assert [j.node_id for j in cfg.joints] == [1, 2, 3]
+    assert cfg.scenario.n_joints == 3
+    assert cfg.telemetry.listen == ("tcp/127.0.0.1:7447",)
+
+
+@pytest.mark.parametrize("old,new,field,words", [
+    ("node_id = 2", "node_id = 300", "joint[1].node_id", "<= 127"),
+    ("node_id = 2", "node_id = 1", "joint[1].node_id", "used twice"),
+    ("gear_ratio = 10.0\ncounts_per_rev = 16384\nrated_torque = 1.0\ntorque_limit = 40.0\nvelocity_limit = 10.0\nposition_limits = [-2.5, 2.5]",
+     "gear_ratio = -1.0\ncounts_per_rev = 16384\nrated_torque = 1.0\ntorque_limit = 40.0\nvelocity_limit = 10.0\nposition_limits = [-2.5, 2.5]",
+     "joint[1].gear_ratio", "> 0.0"),
+    ('protocol = "cia402"\nnode_id = 3', 'protocol = "canopen"\nnode_id = 3', "joint[2].protocol", "cia402, mit"),
+    ("bitrate = 1000000", "bitrate = 2000000", "bus[0].bitrate", "<= 1000000"),
+    ("bitrate = 1000000", "bitrate = 1000000\nbitrat = 5", "bus[0].bitrat", "unknown key"),
+    ('bus = "can0"\nprotocol = "cia402"\nnode_id = 3', 'bus = "can9"\nprotocol = "cia402"\nnode_id = 3', "joint[2].bus", "no [[bus]] named 'can9'"),
+    ("position_limits = [-3.0, 3.0]", "position_limits = [3.0, -3.0]", "joint[0].position_limits", "min < max"),
+    ("decimation = 10", "decimation = 0", "telemetry.decimation", ">= 1"),
+    ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["localhost"]', "telemetry.listen", "not a Zenoh endpoint"),
+    ('name = "arm3dof"', 'name = "arm 3dof"', "robot.name", "Zenoh key chunk"),
+])
+def test_bad_field_is_named(tmp_path: Path, old: str, new: str, field: str, words: str) -> None:
+    assert old in BASE, old
+    path = write(tmp_path, BASE.replace(old, new, 1))
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    message = str(info.value)
+    assert message.startswith(str(path)), message
+    assert f": {field}: " in message, message
+    assert words in message, message
+
+
+def test_missing_joint_is_reported_against_scenario(tmp_path: Path) -> None:
+    text = BASE[: BASE.index('[[joint]]\nname = "joint3"')] + BASE[BASE.index("[controller]"):]
+    with pytest.raises(ConfigError, match="has 3 joints, the config lists 2"):
+        load_config(write(tmp_path, text))
+
+
+def test_syntax_error_names_file(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE + "\n[oops\n")
+    with pytest.raises(ConfigError, match=r"<syntax>"):
+        load_config(path)
+
+
+def test_scenario_errors_name_field(tmp_path: Path) -> None:
+    text = (CONFIGS / "scenarios" / "arm3dof.toml").read_text().replace("amplitude = [1.0, 0.4, 0.4]", "amplitude = [1.0, 0.4]")
+    text = text.replace('"../urdf/', f'"{CONFIGS}/urdf/')
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=r"reference\.amplitude: must have 3 values"):
+        load_scenario(path)
+
+
+def test_cli_config_error_is_one_line_and_nonzero(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("node_id = 2", "node_id = 0", 1))
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--config", str(path), "--duration", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "joint[1].node_id" in lines[0] and ">= 1" in lines[0]
