@@ -32,7 +32,11 @@ class HubError(VirtualBusError):
     """The hub cannot start or run (socket path in use, bad parameter)."""
 
 
-class HubNotFoundError(VirtualBusError, _can.CanInitializationError):
+class HubInitError(VirtualBusError, _can.CanInitializationError):
+    """A HubBus could not join its hub (no answer, or the hub cannot do what was asked)."""
+
+
+class HubNotFoundError(HubInitError):
     """No hub listens at the socket path a HubBus was asked to connect to."""
 
 
@@ -40,5 +44,5 @@ class HubConnectionLost(VirtualBusError, _can.CanOperationError):
     """The hub went away (or closed this client) while the bus was in use."""
 
 
-class HubTimeoutError(VirtualBusError, _can.CanTimeoutError):
+class HubTimeoutError(VirtualBusError, _can.CanOperationError, _can.CanTimeoutError):
     """The hub did not answer (handshake, stats request, transmit buffer) in time."""

@@ -18,6 +18,7 @@ per-client sequence number): the role SO_TIMESTAMPNS and MSG_DONTROUTE play on a
 """
 from __future__ import annotations
 
+import json
 import struct
 from typing import NamedTuple
 
@@ -228,3 +229,32 @@ def to_message(frame: Frame, timestamp: float = 0.0, *, is_rx: bool = True,
 def unpack(buf: bytes | bytearray | memoryview, timestamp: float = 0.0) -> can.Message:
     """Decode one SocketCAN datagram into a can.Message (strict, see :func:`decode`)."""
     return to_message(decode(buf), timestamp)
+
+
+# --- control datagrams (hub <-> client, in-band) ---------------------------------------------
+# b"HILc" + a UTF-8 JSON object. Never 16/72/32/88 bytes long (padded with JSON whitespace if
+# need be), so the datagram size alone tells a control message from a frame.
+CONTROL_MAGIC = b"HILc"
+_FRAME_SIZES = frozenset((CAN_MTU, CANFD_MTU, RX_CAN_SIZE, RX_CANFD_SIZE))
+
+
+def encode_control(obj: dict) -> bytes:
+    """A control datagram carrying obj (JSON-serialisable dict)."""
+    raw = CONTROL_MAGIC + json.dumps(obj, separators=(",", ":")).encode()
+    while len(raw) in _FRAME_SIZES:
+        raw += b" "
+    return raw
+
+
+def decode_control(buf: bytes | bytearray | memoryview) -> dict:
+    """The dict inside a control datagram; WireDecodeError if it is not one."""
+    raw = bytes(buf)
+    if len(raw) in _FRAME_SIZES or not raw.startswith(CONTROL_MAGIC):
+        raise WireDecodeError(f"control: {len(raw)}-byte datagram is not a HILc control message")
+    try:
+        obj = json.loads(raw[len(CONTROL_MAGIC):])
+    except ValueError as err:
+        raise WireDecodeError(f"control: payload is not JSON ({err})") from err
+    if not isinstance(obj, dict) or not isinstance(obj.get("op"), str):
+        raise WireDecodeError("control: payload is not a JSON object with a string 'op'")
+    return obj

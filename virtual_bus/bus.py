@@ -1,0 +1,274 @@
+"""HubBus: a python-can Bus on the userspace hub (entry point ``hilbus``, group can.interface).
+
+    bus = can.Bus(interface="hilbus", channel="/tmp/hil/can0.sock", receive_own_messages=False)
+
+Drivers run unchanged on socketcan, virtual and this bus. Frames travel in SocketCAN's binary
+layout over a Unix SOCK_SEQPACKET connection to a virtual_bus.hub.Hub (protocol in hub.py).
+Timestamps are the hub's end-of-frame times (wall clock in realtime timing, the virtual bus
+clock in virtual timing). Filters are applied by the hub (like kernel filters) and checked
+again here, so a frame that raced a filter change never leaks; error frames pass every filter,
+as on SocketCAN. The per-frame path uses one preallocated TX and RX buffer; the only object
+made per received frame is the can.Message (and its data bytearray).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import select
+import socket
+import struct
+import time
+from typing import Any
+
+import can
+from can.bus import BusState, CanProtocol
+
+from virtual_bus import wire
+from virtual_bus.errors import (HubConnectionLost, HubInitError, HubNotFoundError,
+                                HubTimeoutError, WireDecodeError)
+
+log = logging.getLogger(__name__)
+
+_SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+_HDR = wire.HEADER.unpack_from
+_TRL = wire.RX_TRAILER.unpack_from
+_TRL_SIZE = wire.RX_TRAILER.size
+_EFF, _RTR, _ERR = wire.CAN_EFF_FLAG, wire.CAN_RTR_FLAG, wire.CAN_ERR_FLAG
+_EFF_MASK, _SFF_MASK = wire.CAN_EFF_MASK, wire.CAN_SFF_MASK
+_CAN_ERR_BUSOFF = 0x40
+NO_HUB_HINT = "start one with `hil bus` or use `hil demo`"
+
+
+class HubBus(can.BusABC):
+    """One node on a userspace CAN hub."""
+
+    def __init__(self, channel: str | os.PathLike[str], *, receive_own_messages: bool = False,
+                 can_filters: can.typechecking.CanFilters | None = None, fd: bool = False,
+                 connect_timeout: float = 5.0, name: str | None = None, **kwargs: Any) -> None:
+        """Connect to the hub listening at `channel` (a socket path).
+
+        :raises HubNotFoundError: (a can.CanInitializationError) nothing listens at channel.
+        :raises HubInitError: the hub did not answer in connect_timeout, or cannot do CAN FD.
+        """
+        path = os.fspath(channel)
+        self.channel = path
+        self.receive_own_messages = receive_own_messages
+        self._fd = fd
+        self._state = BusState.ACTIVE
+        self._closed = False
+        self.hub_drops = 0  # frames the hub could not hand us (our socket was full)
+        self._seq = 0
+        self._rx = bytearray(256)
+        self._rx_view = memoryview(self._rx)
+        self._tx = bytearray(wire.CANFD_MTU)
+        self._tx_view = memoryview(self._tx)
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            welcome = self._connect(sock, path, connect_timeout, name)
+        except BaseException:
+            sock.close()
+            raise
+        self._sock = sock
+        self.client_id = int(welcome.get("client_id", 0))
+        self.hub_info = welcome
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self.channel_info = (f"hilbus {path} (client {self.client_id}, {welcome.get('bitrate')} "
+                             f"bit/s, {welcome.get('timing')} timing)")
+        bitrate = kwargs.get("bitrate")
+        if bitrate is not None and bitrate != welcome.get("bitrate"):
+            log.warning("%s: bitrate=%s requested but the hub runs at %s bit/s", path, bitrate,
+                        welcome.get("bitrate"))
+        super().__init__(channel=path, can_filters=can_filters, **kwargs)
+
+    def _connect(self, sock: socket.socket, path: str, timeout: float,
+                 name: str | None) -> dict[str, Any]:
+        try:
+            sock.connect(path)
+        except (FileNotFoundError, ConnectionRefusedError, NotADirectoryError) as err:
+            raise HubNotFoundError(f"no hub listening at {path}: {NO_HUB_HINT}") from err
+        except OSError as err:
+            raise HubNotFoundError(f"cannot connect to a hub at {path} ({err.strerror}): "
+                                   f"{NO_HUB_HINT}") from err
+        sock.send(wire.encode_control({
+            "op": "hello", "role": "bus", "name": name or f"pid{os.getpid()}",
+            "pid": os.getpid(), "recv_own": self.receive_own_messages, "fd": self._fd}))
+        sock.setblocking(False)
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([sock], [], [], left)[0]:
+                raise HubInitError(f"hub at {path} did not answer the handshake in {timeout} s")
+            try:
+                data = sock.recv(4096)
+            except BlockingIOError:
+                continue
+            except OSError as err:
+                raise HubNotFoundError(f"hub at {path} dropped the connection: {err}") from err
+            if not data:
+                raise HubNotFoundError(f"hub at {path} closed the connection during the handshake")
+            try:
+                msg = wire.decode_control(data)
+            except WireDecodeError:
+                continue  # not ours yet (cannot happen: no frames before the welcome)
+            if msg["op"] == "welcome":
+                if self._fd and not msg.get("fd"):
+                    raise HubInitError(f"hub at {path} is classic CAN; fd=True needs a hub "
+                                       "started with --fd or --data-bitrate")
+                return msg
+            if msg["op"] == "error":
+                raise HubInitError(f"hub at {path} refused the handshake: {msg.get('error')}")
+
+    # --- python-can API ---------------------------------------------------------------------
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Queue msg on this node's TX FIFO at the hub.
+
+        :raises can.CanOperationError: bus shut down, FD frame on a classic bus, error frame.
+        :raises HubTimeoutError: the transmit buffer stayed full for `timeout` seconds.
+        :raises HubConnectionLost: the hub went away.
+        :raises WireEncodeError: (a ValueError) the message does not fit its frame format.
+        """
+        if self._closed:
+            raise can.CanOperationError(f"{self.channel}: send on a bus that is shut down")
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError(f"{self.channel}: CAN FD frame on a classic bus "
+                                        "(open HubBus with fd=True)")
+        if msg.is_error_frame:
+            raise can.CanOperationError(f"{self.channel}: error frames are made by the bus, "
+                                        "not sent (use the hub's fault injection)")
+        n = wire.pack_into(self._tx, msg)
+        frame = self._tx_view[:n]
+        deadline = None
+        while True:
+            try:
+                self._sock.send(frame, _SEND_FLAGS)
+                return
+            except BlockingIOError:
+                pass
+            except OSError as err:
+                raise self._lost(err) from err
+            if deadline is None:
+                deadline = time.monotonic() + timeout if timeout is not None else None
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                raise HubTimeoutError(f"{self.channel}: transmit buffer full for {timeout} s")
+            try:
+                select.select([], [self._sock], [], left)
+            except (OSError, ValueError) as err:
+                raise self._lost(err) from err
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._closed:
+            raise can.CanOperationError(f"{self.channel}: recv on a bus that is shut down")
+        sock, buf = self._sock, self._rx
+        deadline = None
+        while True:
+            try:
+                n = sock.recv_into(buf, 256, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                if timeout is not None:
+                    if deadline is None:
+                        deadline = time.monotonic() + timeout
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        return None, True
+                else:
+                    left = None
+                try:
+                    select.select([sock], [], [], left)
+                except (OSError, ValueError) as err:
+                    raise self._lost(err) from err
+                continue
+            except OSError as err:
+                raise self._lost(err) from err
+            if n == wire.RX_CAN_SIZE or n == wire.RX_CANFD_SIZE:
+                msg = self._message(buf, n)
+                if msg.is_error_frame or self._filters is None or self._matches_filters(msg):
+                    return msg, True
+            elif n == 0:
+                raise self._lost(None)
+            else:
+                self._control(self._rx_view[:n])
+            if timeout is not None and deadline is not None and time.monotonic() >= deadline:
+                return None, True
+
+    def _message(self, buf: bytearray, n: int) -> can.Message:
+        can_id, length, flags, _res, last = _HDR(buf, 0)
+        ts, rx_flags, seq = _TRL(buf, n - _TRL_SIZE)
+        gap = (seq - self._seq - 1) & 0xFFFFFFFF
+        if gap:
+            self.hub_drops += gap
+        self._seq = seq
+        ext = bool(can_id & _EFF)
+        err = bool(can_id & _ERR)
+        if n == wire.RX_CANFD_SIZE:
+            return can.Message(
+                timestamp=ts, arbitration_id=can_id & _EFF_MASK if ext else can_id & _SFF_MASK,
+                is_extended_id=ext, is_error_frame=err, channel=self.channel, dlc=length,
+                data=buf[8:8 + length], is_fd=True, is_rx=not rx_flags & wire.RX_FLAG_ECHO,
+                bitrate_switch=bool(flags & wire.CANFD_BRS),
+                error_state_indicator=bool(flags & wire.CANFD_ESI))
+        remote = bool(can_id & _RTR)
+        dlc = last if length == 8 and 8 < last <= 15 else length
+        if err:
+            if can_id & _CAN_ERR_BUSOFF:
+                self._state = BusState.ERROR
+            arb = can_id & _EFF_MASK
+        else:
+            arb = can_id & (_EFF_MASK if ext else _SFF_MASK)
+        return can.Message(
+            timestamp=ts, arbitration_id=arb, is_extended_id=ext, is_remote_frame=remote,
+            is_error_frame=err, channel=self.channel, dlc=dlc,
+            data=None if remote else buf[8:8 + length], is_rx=not rx_flags & wire.RX_FLAG_ECHO)
+
+    def _control(self, data: memoryview) -> None:
+        try:
+            msg = wire.decode_control(data)
+        except WireDecodeError as err:
+            log.warning("%s: ignoring a datagram from the hub: %s", self.channel, err)
+            return
+        if msg["op"] == "error":
+            log.warning("%s: hub reports: %s", self.channel, msg.get("error"))
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """Let the hub drop what we would discard anyway (saves a wake-up per foreign frame)."""
+        if getattr(self, "_sock", None) is None or self._closed:
+            return
+        payload = None if not filters else [
+            {"can_id": int(f["can_id"]), "can_mask": int(f["can_mask"]),
+             **({"extended": bool(f["extended"])} if "extended" in f else {})} for f in filters]
+        try:
+            self._sock.send(wire.encode_control({"op": "filters", "filters": payload}), _SEND_FLAGS)
+        except OSError as err:
+            raise self._lost(err) from err
+
+    def _lost(self, err: BaseException | None) -> HubConnectionLost:
+        self._state = BusState.ERROR
+        why = f" ({err})" if err else ""
+        return HubConnectionLost(f"hub at {self.channel} went away{why}")
+
+    def fileno(self) -> int:
+        """The socket's fd, so select()/Notifier can wait on the bus."""
+        return self._sock.fileno()
+
+    @property
+    def state(self) -> BusState:
+        """ACTIVE; ERROR after a bus-off error frame or when the hub went away."""
+        return self._state
+
+    def hub_stats(self, timeout: float = 2.0) -> dict[str, Any]:
+        """The hub's stats (over a separate control connection, so recv() is not disturbed)."""
+        from virtual_bus.hub import read_hub_stats
+
+        return read_hub_stats(self.channel, timeout)
+
+    def shutdown(self) -> None:
+        """Leave the hub (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        super().shutdown()
+        self._sock.close()
+
+
+# struct size sanity (the protocol depends on these exact sizes)
+assert struct.calcsize("=IBBBB") == 8 and wire.RX_CAN_SIZE == 32 and wire.RX_CANFD_SIZE == 88
