@@ -42,6 +42,7 @@ class RunOptions:
     progress: Callable[[int, int], None] | None = None
     realtime_priority: int = 0
     cpu: int | None = None
+    sink_mode: str = "process"
 
 
 def build_controller(cfg: HilConfig) -> Any:
@@ -72,8 +73,7 @@ def run_dir(cfg: HilConfig, out_dir: str | None) -> Path:
 
 def run_service(cfg: HilConfig, opts: RunOptions) -> int:
     """Run the controller; returns the process exit code (0, or a StopReason value on a fault)."""
-    from hil.recording import McapRecorder
-    from hil.sink import RecordSink
+    from hil.sink import RecorderSpec, RecordSink, TelemetrySpec
 
     controller = build_controller(cfg)
     reference = scenario_reference(cfg.scenario).at
@@ -84,22 +84,18 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
     metadata = {"robot": cfg.robot, "config": str(Path(cfg.path).resolve()), "scenario": cfg.scenario.name,
                 "controller": cfg.controller.name, "clock": opts.clock, "rate_hz": str(rate),
                 "params": json.dumps(params_dict(controller))}
-    recorder = McapRecorder(str(mcap_path), robot=cfg.robot, joint_names=list(cfg.joint_names),
-                            bus_names=[b.name for b in cfg.buses], metadata=metadata) if cfg.recording.enabled else None
-    session = telemetry = None
+    recorder = RecorderSpec(path=str(mcap_path), robot=cfg.robot, joint_names=cfg.joint_names,
+                            bus_names=tuple(b.name for b in cfg.buses), metadata=metadata) if cfg.recording.enabled else None
+    telemetry = None
     if cfg.telemetry.enabled:
-        import zenoh
-
-        from hil.telemetry import TelemetryPublisher
-        from hil.zenoh_config import make_zenoh_config
-
-        listen = list(opts.zenoh_listen) if opts.zenoh_listen is not None else list(cfg.telemetry.listen)
-        zconf = make_zenoh_config(listen=listen or None, connect=list(cfg.telemetry.connect) or None,
+        listen = tuple(opts.zenoh_listen) if opts.zenoh_listen is not None else tuple(cfg.telemetry.listen)
+        telemetry = TelemetrySpec(robot=cfg.robot, joint_names=cfg.joint_names, bus_names=tuple(b.name for b in cfg.buses),
+                                  decimation=cfg.telemetry.decimation, listen=listen or None,
+                                  connect=tuple(cfg.telemetry.connect) or None,
                                   config_file=cfg.telemetry.zenoh_config or None)
-        session = zenoh.open(zconf)
-        telemetry = TelemetryPublisher(session, cfg.robot, cfg.joint_names, decimation=cfg.telemetry.decimation,
-                                       bus_names=[b.name for b in cfg.buses])
-    sink = RecordSink(len(cfg.joints), recorder=recorder, telemetry=telemetry)
+    # the recorder and the Zenoh session live in a child process fed through shared memory:
+    # a zstd chunk flush or a slow subscriber never stalls the loop (FIELD_NOTES §8)
+    sink = RecordSink(len(cfg.joints), recorder=recorder, telemetry=telemetry, mode=opts.sink_mode)
     frames = FrameBuffer()
     frames.use_bit_counter(frame_bits)
     groups = group_joints(cfg)
@@ -113,18 +109,18 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
             bus = open_bus(g.bus)
             buses.append(bus)
             cyclic.append(host_cyclic_bus(g, bus, FrameCollector(g.bus_index, frames)))
-        sink.event("info", "start", f"starting {len(cyclic)} bus(es), {len(cfg.joints)} joints, "
+        sink.submit_event("info", "start", f"starting {len(cyclic)} bus(es), {len(cfg.joints)} joints, "
                    f"{cfg.controller.name} at {rate:g} Hz, clock {opts.clock}", time.time_ns())
         try:
             for c in cyclic:
                 c.start()
         except DriveError as err:
-            sink.event("error", "start", f"drive start-up failed: {err}", time.time_ns())
+            sink.submit_event("error", "start", f"drive start-up failed: {err}", time.time_ns())
             raise
         started = True
         warnings = prepare_realtime(priority=opts.realtime_priority, cpu=opts.cpu) if opts.clock == "realtime" else []
         for w in warnings:
-            sink.event("warning", "realtime", w, time.time_ns())
+            sink.submit_event("warning", "realtime", w, time.time_ns())
         loop = ControlLoop(buses=cyclic, joint_map=JointMap(tuple(g.indices for g in groups)), controller=controller,
                            reference=reference, supervisor=make_supervisor(cfg), pacer=make_pacer(opts.clock, 1.0 / rate),
                            sink=sink, frames=frames, n_joints=len(cfg.joints),
@@ -137,30 +133,26 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
         if result.stop_reason is not StopReason.NONE:
-            sink.event("error", "supervisor", f"safety stop: {result.stop_reason.name}: {result.stop_detail}",
+            sink.submit_event("error", "supervisor", f"safety stop: {result.stop_reason.name}: {result.stop_detail}",
                        time.time_ns())
             exit_code = int(result.stop_reason)
         elif result.interrupted:
-            sink.event("info", "stop", "stopped by signal", time.time_ns())
+            sink.submit_event("info", "stop", "stopped by signal", time.time_ns())
             exit_code = EXIT_INTERRUPTED
     except DriveError as err:
         exit_code = EXIT_START_FAILED if not started else int(StopReason.DRIVE_FAULT)
-        sink.event("error", "drive", str(err), time.time_ns())
+        sink.submit_event("error", "drive", str(err), time.time_ns())
         raise HilError(str(err)) from err
     finally:
         for c in cyclic:
             try:
                 c.stop()
             except Exception as err:  # noqa: BLE001 - keep stopping the others, and say so
-                sink.event("error", "stop", f"bus {c.name}: stop failed: {err}", time.time_ns())
+                sink.submit_event("error", "stop", f"bus {c.name}: stop failed: {err}", time.time_ns())
         statuses = [s for c in cyclic for s in c.statuses()]
         counters = {c.name: vars(c.counters).copy() for c in cyclic}
-        sink.event("info", "finish", f"{result.cycles} cycles", time.time_ns())
-        sink_stats = sink.close()
-        if telemetry is not None:
-            telemetry.close()
-        if session is not None:
-            session.close()
+        sink.submit_event("info", "finish", f"{result.cycles} cycles", time.time_ns())
+        sink_stats = sink.close(raise_errors=False)._asdict()
         close_all(buses)
         summary = loop_summary(cfg, opts, result, frames, counters, statuses, sink_stats,
                                str(mcap_path) if recorder else None, exit_code)
@@ -202,6 +194,6 @@ def loop_summary(cfg: HilConfig, opts: RunOptions, res: LoopResult, frames: Fram
         "drives": [{"joint": s.joint, "node_id": s.node_id, "state": s.state, "fault": s.fault,
                     "fault_text": s.fault_text} for s in statuses],
         "recording": recording,
-        "recording_stats": sink_stats if isinstance(sink_stats, dict) else getattr(sink_stats, "__dict__", None),
+        "recording_stats": sink_stats,
         "telemetry": keys.prefix(cfg.robot) if cfg.telemetry.enabled else None,
     }
