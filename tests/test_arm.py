@@ -1,0 +1,149 @@
+"""ArmPlant: physics (energy, equilibrium, RK4 order), ZOH/sub-steps, disturbance, errors."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import _analytic2dof as ana
+from controller.model import RobotModel
+from virtual_bus.arm import ArmPlant, ScenarioDisturbance
+from virtual_bus.errors import PlantError, VirtualBusError
+
+URDF = Path(__file__).resolve().parent.parent / "configs" / "urdf"
+
+
+@pytest.fixture(scope="module")
+def paper() -> RobotModel:
+    return RobotModel.from_urdf(URDF / "paper2dof.urdf")
+
+
+def test_free_double_pendulum_conserves_energy(paper: RobotModel) -> None:
+    plant = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0])
+    e0 = ana.energy(plant.q, plant.dq)
+    drift = 0.0
+    for _ in range(200):  # 2 s of a chaotic swing, tau = 0
+        plant.advance([0.0, 0.0], 0.01)
+        drift = max(drift, abs(ana.energy(plant.q, plant.dq) - e0))
+    assert np.abs(plant.dq).max() > 3.0  # it really moved
+    assert drift < 1e-7 * abs(e0)
+    assert plant.energy() == pytest.approx(ana.energy(plant.q, plant.dq), rel=1e-12)
+
+
+def test_gravity_compensation_holds_the_arm_still(paper: RobotModel) -> None:
+    q0 = np.array([0.7, -1.2])
+    plant = ArmPlant(paper, q0, [0.0, 0.0])
+    plant.advance(ana.gravity(q0), 1.0)
+    np.testing.assert_allclose(plant.q, q0, atol=1e-9)
+    np.testing.assert_allclose(plant.dq, 0.0, atol=1e-9)
+    # 1 % less torque than gravity needs: the arm sags.
+    plant.advance(0.99 * ana.gravity(q0), 0.5)
+    assert np.abs(plant.q - q0).max() > 1e-3
+
+
+def test_rk4_is_fourth_order(paper: RobotModel) -> None:
+    def final(substep: float) -> np.ndarray:
+        plant = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], substep_s=substep)
+        plant.advance([1.0, 0.5], 0.2)
+        return np.concatenate([plant.q, plant.dq])
+
+    exact = final(1e-5)
+    err_h, err_h2 = (np.abs(final(h) - exact).max() for h in (4e-3, 2e-3))
+    assert 12.0 < err_h / err_h2 < 20.0  # 2^4 = 16
+
+
+def test_duration_is_split_into_equal_substeps(paper: RobotModel) -> None:
+    a = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], substep_s=1e-4)
+    b = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], substep_s=1e-4)
+    a.advance([1.0, 0.5], 1e-3)  # 10 sub-steps of 1e-4
+    for _ in range(10):
+        b.advance([1.0, 0.5], 1e-4)
+    np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-13)
+    c = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], substep_s=4.5e-4)  # 1 ms -> 3 steps of 1/3 ms
+    d = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], substep_s=1e-3 / 3)
+    c.advance([1.0, 0.5], 1e-3)
+    d.advance([1.0, 0.5], 1e-3)
+    np.testing.assert_array_equal(c.q, d.q)
+    assert a.t == pytest.approx(1e-3) and c.t == pytest.approx(1e-3)
+
+
+def test_zero_order_hold_differs_from_a_ramp(paper: RobotModel) -> None:
+    """The torque is held over the whole duration, not interpolated."""
+    held = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0])
+    held.advance([5.0, 0.0], 0.01)
+    split = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0])
+    split.advance([5.0, 0.0], 0.005)
+    split.advance([0.0, 0.0], 0.005)
+    assert np.abs(held.q - split.q).max() > 1e-6
+
+
+def test_scenario_disturbance_values() -> None:
+    d = ScenarioDisturbance.ismc(3)
+    for t in (0.0, 1.3, 4.999, 5.0, 7.2):
+        step = 0.5 if t >= 5.0 else 0.0
+        expected = [np.sin(2.0 * t) + step, np.sin(2.5 * t + 1.0) + step, np.sin(3.0 * t + 2.0) + step]
+        np.testing.assert_allclose(d(t), expected, atol=1e-15)
+    times = np.array([0.0, 1.3, 4.999, 5.0, 7.2])
+    np.testing.assert_allclose(d.sample(times), np.array([d(t) for t in times]), atol=1e-15)
+
+
+def test_disturbance_enters_as_minus_torque(paper: RobotModel) -> None:
+    """M q̈ + C q̇ + g + D = τ: a constant D is the same as τ − D; a callable without sample() works."""
+    const = np.array([0.7, -0.3])
+    with_d = ArmPlant(paper, [0.3, 0.5], [1.0, 0.0], disturbance=lambda t: const)
+    shifted = ArmPlant(paper, [0.3, 0.5], [1.0, 0.0])
+    for _ in range(20):
+        with_d.advance([2.0, 1.0], 1e-3)
+        shifted.advance(np.array([2.0, 1.0]) - const, 1e-3)
+    np.testing.assert_allclose(with_d.q, shifted.q, atol=1e-13)
+    np.testing.assert_allclose(with_d.disturbance_at(0.3), const)
+
+
+def test_time_varying_disturbance_is_sampled_at_stage_times(paper: RobotModel) -> None:
+    """Sampled and per-call disturbances give the same trajectory."""
+    d = ScenarioDisturbance(2.0, 30.0, 5.0, 1.0, 0.0, 5.0, 2)
+    a = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0], disturbance=d)
+    b = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0], disturbance=lambda t: d(t))
+    for _ in range(50):
+        a.advance([1.0, 0.0], 1e-3)
+        b.advance([1.0, 0.0], 1e-3)
+    np.testing.assert_allclose(a.q, b.q, atol=1e-14)
+
+
+def test_advance_to_lands_on_the_target_time(paper: RobotModel) -> None:
+    plant = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0])
+    for k in range(1, 101):
+        plant.advance_to(k * 1e-3, [0.0, 0.0])
+    assert plant.t == 0.1
+    with pytest.raises(PlantError, match="before the plant time"):
+        plant.advance_to(0.05, [0.0, 0.0])
+
+
+def test_bad_inputs_raise_and_leave_the_state_alone(paper: RobotModel) -> None:
+    plant = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0])
+    with pytest.raises(PlantError, match="tau must be finite"):
+        plant.advance([np.nan, 0.0], 1e-3)
+    with pytest.raises(PlantError, match="tau must have 2 values, got 3"):
+        plant.advance([0.0, 0.0, 0.0], 1e-3)
+    with pytest.raises(PlantError, match="duration must be finite and >= 0"):
+        plant.advance([0.0, 0.0], -1e-3)
+    with pytest.raises(PlantError, match="non-finite"):
+        plant.advance([1e308, 1e308], 1e-3)
+    assert isinstance(PlantError("x"), VirtualBusError)
+    np.testing.assert_array_equal(plant.q, [0.3, 0.5])
+    assert plant.t == 0.0
+    plant.advance([0.0, 0.0], 1e-3)  # a failed advance leaves no NaN behind
+    assert np.all(np.isfinite(plant.q))
+    with pytest.raises(PlantError, match="substep_s"):
+        ArmPlant(paper, [0.0, 0.0], [0.0, 0.0], substep_s=0.0)
+    with pytest.raises(PlantError, match="q0 must have 2 values"):
+        ArmPlant(paper, [0.0], [0.0, 0.0])
+
+
+def test_state_attributes_are_copies(paper: RobotModel) -> None:
+    plant = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0])
+    q = plant.q
+    q[0] = 99.0
+    assert plant.q[0] == 0.3
