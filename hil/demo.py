@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from hil.config import HilConfig
+from hil.errors import HilError
 from hil.procs import Child
 from hil.service import run_dir
 
@@ -148,8 +149,8 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
         shutil.rmtree(sockets, ignore_errors=True)
 
 
-class DemoError(Exception):
-    pass
+class DemoError(HilError):
+    """A demo child process failed; the message quotes its log."""
 
 
 def _tail(child: Child) -> str:

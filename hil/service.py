@@ -3,6 +3,7 @@ recording and the telemetry from a config, runs the loop, and stops safely on ev
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import time
@@ -150,7 +151,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
             except Exception as err:  # noqa: BLE001 - keep stopping the others, and say so
                 sink.submit_event("error", "stop", f"bus {c.name}: stop failed: {err}", time.time_ns())
         statuses = [s for c in cyclic for s in c.statuses()]
-        counters = {c.name: vars(c.counters).copy() for c in cyclic}
+        counters = {c.name: dataclasses.asdict(c.counters) for c in cyclic}
         sink.submit_event("info", "finish", f"{result.cycles} cycles", time.time_ns())
         sink_stats = sink.close(raise_errors=False)._asdict()
         close_all(buses)
