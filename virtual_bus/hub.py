@@ -7,8 +7,10 @@ at equal base id a standard data frame beats a standard remote frame beats an ex
 at the configured bitrate(s). When it ends it is delivered to every other client (and to the
 sender if it asked for its own messages), stamped with the end-of-frame time.
 
-Clocks: ``timing="realtime"`` uses wall time (``time.time()``, like SocketCAN timestamps) and
-waits precisely for each end of frame (select until ``spin_s`` before, then poll). Arrival times
+Clocks: the bus clock runs from 0.0 at open() (kept relative, so sums of frame times stay
+exact to the ns). ``timing="realtime"``: it is wall time, and delivered timestamps are
+``epoch + bus time`` (epoch seconds like SocketCAN's, with a double's ~0.25 µs resolution); waits
+precisely for each end of frame (select until ``spin_s`` before, then poll). Arrival times
 come from the kernel (SO_TIMESTAMPNS), so a late hub wake-up changes when frames are *handed
 out*, never their modelled order or timestamps. ``timing="virtual"``: no waiting; the bus clock
 starts at 0.0 and advances only by bus occupancy; pending frames go out at once, still in
@@ -165,7 +167,9 @@ class Hub:
         self._out = bytearray(wire.RX_CANFD_SIZE)
         self._out_view = memoryview(self._out)
         # the wire
-        self._t0 = time.time() if self._realtime else 0.0
+        self._t0 = 0.0  # bus clock at open()
+        self._epoch_ns = 0  # realtime: wall time (ns) at bus time 0
+        self._epoch = 0.0  # added to bus time in delivered timestamps
         self._free_at = self._t0  # end of the last bus occupancy (bus clock)
         self._inflight: tuple[_Pending, float, float] | None = None
         self._busy_log: deque[tuple[float, float]] = deque()
@@ -208,7 +212,9 @@ class Hub:
         sock.listen(64)
         sock.setblocking(False)
         self._listener = sock
-        self._t0 = time.time() if self._realtime else 0.0
+        if self._realtime:
+            self._epoch_ns = time.time_ns()
+            self._epoch = self._epoch_ns * 1e-9
         self._free_at = self._t0
         if self._inj and self._inj.babble_raw:
             self._babble_due = self._t0 + self.faults.babble_start_s
@@ -298,7 +304,10 @@ class Hub:
             self._advance()
 
     def _now(self) -> float:
-        return time.time() if self._realtime else self._free_at
+        return self._wall() if self._realtime else self._free_at
+
+    def _wall(self) -> float:
+        return (time.time_ns() - self._epoch_ns) * 1e-9
 
     def _timeout(self) -> float | None:
         if not self._realtime:
@@ -311,7 +320,7 @@ class Hub:
             t = min(self._babble_due, self._busoff_at) if not self.bus_off else math.inf
         if t == math.inf:
             return None
-        remaining = t - time.time()
+        remaining = t - self._wall()
         return 0.0 if remaining <= self.spin_s else remaining - self.spin_s
 
     def _has_pending(self) -> bool:
@@ -369,10 +378,11 @@ class Hub:
             if size == wire.CAN_MTU or size == wire.CANFD_MTU:
                 arrival = self._free_at
                 if self._realtime:
-                    arrival = time.time()
                     if anc:
                         sec, nsec = _TIMESPEC.unpack_from(anc[0][2])
-                        arrival = sec + nsec * 1e-9
+                        arrival = (sec * 1_000_000_000 + nsec - self._epoch_ns) * 1e-9
+                    else:
+                        arrival = self._wall()
                 self._queue_frame(c, data, arrival)
             else:
                 self._control(c, data)
@@ -411,7 +421,7 @@ class Hub:
 
     # --- the wire model ---------------------------------------------------------------------
     def _advance(self) -> None:
-        now = time.time() if self._realtime else math.inf
+        now = self._wall() if self._realtime else math.inf
         for _ in range(_MAX_BATCH):
             if self._inflight is not None:
                 pending, start, end = self._inflight
@@ -557,7 +567,7 @@ class Hub:
                     continue
                 flags = 0
             c.seq = (c.seq + 1) & 0xFFFFFFFF
-            wire.RX_TRAILER.pack_into(out, n, ts, flags, c.seq)
+            wire.RX_TRAILER.pack_into(out, n, ts + self._epoch, flags, c.seq)
             try:
                 c.sock.send(view[:n + wire.RX_TRAILER.size], _SEND_FLAGS)
             except BlockingIOError:
@@ -576,7 +586,7 @@ class Hub:
     def _send_one(self, c: _Client, raw: bytes, ts: float, flags: int) -> None:
         c.seq = (c.seq + 1) & 0xFFFFFFFF
         try:
-            c.sock.send(raw + wire.RX_TRAILER.pack(ts, flags, c.seq), _SEND_FLAGS)
+            c.sock.send(raw + wire.RX_TRAILER.pack(ts + self._epoch, flags, c.seq), _SEND_FLAGS)
             c.rx += 1
         except BlockingIOError:
             c.rx_drops += 1
@@ -601,7 +611,7 @@ class Hub:
                     self._all.remove(c)  # transient stats readers are not bus nodes
                 self._reply(c, {"op": "welcome", "client_id": c.cid, "bitrate": self.bitrate,
                                 "data_bitrate": self.data_bitrate, "fd": self.fd,
-                                "timing": self.timing, "clock": self._now()})
+                                "timing": self.timing, "clock": self._now() + self._epoch})
             elif op == "filters":
                 c.filters = _parse_filters(msg.get("filters"))
             elif op == "stats":
@@ -630,7 +640,7 @@ class Hub:
         return {
             "socket": self.socket_path, "timing": self.timing, "bitrate": self.bitrate,
             "data_bitrate": self.data_bitrate, "fd": self.fd, "stuffing": self.stuffing,
-            "clock_s": elapsed, "frames": self.frames, "bits": self.bits,
+            "epoch": self._epoch, "clock_s": elapsed, "frames": self.frames, "bits": self.bits,
             "error_frames": self.error_frames, "busy_s": self.busy_s,
             "load": self.busy_s / elapsed if elapsed > 0 else 0.0,
             "load_window": max(0.0, busy_window) / self.window_s, "window_s": self.window_s,

@@ -1,0 +1,388 @@
+"""The hub as a wire model: arbitration, bit time, load accounting, faults, robustness.
+
+The hub runs as a thread here (and as a process in test_hubbus.py). Assertions are on the
+hub's own timestamps and counters, never on wall-clock performance.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import time
+from pathlib import Path
+from typing import Iterator
+
+import can
+import pytest
+
+from virtual_bus import faults as F
+from virtual_bus import timing, wire
+from virtual_bus.bus import HubBus
+from virtual_bus.errors import FaultSpecError, HubError
+from virtual_bus.faults import FaultConfig
+from virtual_bus.hub import Hub, arbitration_key, read_hub_stats
+
+
+def std(arb: int, n: int = 8, **kw: object) -> can.Message:
+    return can.Message(arbitration_id=arb, is_extended_id=False, data=bytes(n), **kw)
+
+
+def recv_n(bus: can.BusABC, n: int, timeout: float = 5.0) -> list[can.Message]:
+    out: list[can.Message] = []
+    deadline = time.monotonic() + timeout
+    while len(out) < n:
+        left = deadline - time.monotonic()
+        msg = bus.recv(max(left, 0.0))
+        if msg is None:
+            raise AssertionError(f"got {len(out)} of {n} frames before the timeout: {out}")
+        out.append(msg)
+    return out
+
+
+def drain(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (msg := bus.recv(0)) is not None:
+        out.append(msg)
+    return out
+
+
+@pytest.fixture
+def sock(tmp_path: Path) -> str:
+    return str(tmp_path / "h.sock")
+
+
+@pytest.fixture
+def buses() -> Iterator[list[HubBus]]:
+    made: list[HubBus] = []
+    yield made
+    for b in made:
+        b.shutdown()
+
+
+def open_bus(made: list[HubBus], path: str, **kw: object) -> HubBus:
+    bus = HubBus(path, **kw)
+    made.append(bus)
+    return bus
+
+
+# --- arbitration and bit time ----------------------------------------------------------------
+def test_arbitration_key_order() -> None:
+    std_data = arbitration_key(0x100, False, False)
+    std_rtr = arbitration_key(0x100, False, True)
+    ext = arbitration_key(0x100 << 18, True, False)
+    ext_rtr = arbitration_key(0x100 << 18, True, True)
+    assert std_data < std_rtr < ext < ext_rtr < arbitration_key(0x101, False, False)
+    assert arbitration_key(0x0FF << 18 | 0x3FFFF, True, True) < std_data
+
+
+def test_arbitration_lowest_id_first_and_per_client_fifo(sock: str, buses: list[HubBus]) -> None:
+    # 5 kbit/s: the blocker occupies the wire ~22 ms while everybody queues behind it
+    with Hub(sock, bitrate=5_000) as hub:
+        a, b, c = (open_bus(buses, sock) for _ in range(3))
+        mon = open_bus(buses, sock)
+        a.send(std(0x7FF))
+        a.send(std(0x200))
+        a.send(std(0x080))  # behind a's own 0x200: a controller sends its queue in order
+        b.send(std(0x100))
+        b.send(std(0x300, 2))
+        c.send(std(0x150, 0))
+        got = recv_n(mon, 6)
+        assert [m.arbitration_id for m in got] == [0x7FF, 0x100, 0x150, 0x200, 0x080, 0x300]
+        # back to back: each delivery is one frame time after the previous one (to the
+        # resolution of an epoch timestamp in a double, ~0.25 µs)
+        for prev, cur in zip(got, got[1:]):
+            assert cur.timestamp - prev.timestamp == pytest.approx(
+                timing.frame_duration_s(cur, 5_000), abs=1e-6)
+        stats = hub.stats()
+    assert stats["frames"] == 6
+    assert stats["bits"] == sum(timing.frame_bits(m) for m in got)
+
+
+def test_standard_beats_extended_at_equal_base_id(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, bitrate=5_000) as _hub:
+        a, b, c, d = (open_bus(buses, sock) for _ in range(4))
+        mon = open_bus(buses, sock)
+        a.send(std(0x7FF))
+        b.send(can.Message(arbitration_id=0x100 << 18, is_extended_id=True, data=bytes(1)))
+        c.send(can.Message(arbitration_id=0x100, is_extended_id=False, is_remote_frame=True, dlc=1))
+        d.send(std(0x100, 1))
+        got = recv_n(mon, 4)
+    assert [(m.arbitration_id, m.is_extended_id, m.is_remote_frame) for m in got] == [
+        (0x7FF, False, False), (0x100, False, False), (0x100, False, True),
+        (0x100 << 18, True, False)]
+
+
+def test_virtual_timing_load_accounting_is_exact(sock: str, buses: list[HubBus]) -> None:
+    frames = [std(0x080, 0), std(0x201, 4), std(0x181, 8),
+              can.Message(arbitration_id=0x1234567, is_extended_id=True, data=bytes(8))] * 25
+    with Hub(sock, timing="virtual", bitrate=500_000) as hub:
+        tx, rx = open_bus(buses, sock), open_bus(buses, sock)
+        for m in frames:
+            tx.send(m)
+        got = recv_n(rx, len(frames))
+        stats = hub.stats()
+    expected_t = 0.0
+    for sent, m in zip(frames, got):
+        assert m.arbitration_id == sent.arbitration_id
+        expected_t += timing.frame_duration_s(sent, 500_000)
+        assert m.timestamp == pytest.approx(expected_t, abs=1e-12)
+    bits = sum(timing.frame_bits(m) for m in frames)
+    assert bits == 25 * (47 + 79 + 111 + 131)
+    assert stats["bits"] == bits and stats["frames"] == len(frames)
+    assert stats["busy_s"] == pytest.approx(bits / 500_000, abs=1e-12)
+    assert stats["clock_s"] == pytest.approx(bits / 500_000, abs=1e-12)
+    assert stats["load"] == pytest.approx(1.0)
+    per = {c["id"]: c for c in stats["clients"]}
+    assert per[tx.client_id]["tx"] == len(frames) and per[rx.client_id]["rx"] == len(frames)
+
+
+def test_worst_case_stuffing_option(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual", stuffing="worst") as _hub:
+        tx, rx = open_bus(buses, sock), open_bus(buses, sock)
+        tx.send(std(0x10))
+        assert recv_n(rx, 1)[0].timestamp == pytest.approx(135e-6)
+
+
+def test_fd_frames_use_two_bit_rates(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual", data_bitrate=5_000_000) as _hub:
+        tx, rx = open_bus(buses, sock, fd=True), open_bus(buses, sock, fd=True)
+        classic = open_bus(buses, sock)  # no FD: like a socket without CAN_RAW_FD_FRAMES
+        msg = can.Message(arbitration_id=0x10, is_extended_id=False, is_fd=True,
+                          bitrate_switch=True, data=bytes(range(64)))
+        tx.send(msg)
+        tx.send(std(0x11))
+        got = recv_n(rx, 2)
+        assert got[0].is_fd and got[0].bitrate_switch and got[0].data == msg.data
+        assert got[0].timestamp == pytest.approx(139.8e-6)
+        assert got[1].timestamp - got[0].timestamp == pytest.approx(111e-6)
+        assert [m.arbitration_id for m in recv_n(classic, 1)] == [0x11]
+
+
+# --- robustness ------------------------------------------------------------------------------
+def test_disconnecting_client_is_removed_cleanly(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual") as hub:
+        a, b = open_bus(buses, sock, name="stays"), open_bus(buses, sock)
+        leaver = HubBus(sock, name="leaves")
+        leaver.send(std(0x42))
+        assert recv_n(a, 1)[0].arbitration_id == 0x42
+        leaver.shutdown()
+        a.send(std(0x43))
+        assert recv_n(b, 2)[-1].arbitration_id == 0x43
+        stats = read_hub_stats(sock)
+    gone = [c for c in stats["clients"] if c["name"] == "leaves"]
+    assert gone and not gone[0]["connected"] and gone[0]["tx"] == 1
+
+
+def test_raw_client_vanishing_with_queued_frames(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, bitrate=5_000) as hub:
+        mon = open_bus(buses, sock)
+        raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        raw.connect(sock)
+        for arb in (0x7F0, 0x7F1, 0x7F2):
+            raw.send(wire.pack(std(arb)))
+        assert recv_n(mon, 1)[0].arbitration_id == 0x7F0
+        raw.close()  # mid-run, with frames still queued
+        open_bus(buses, sock).send(std(0x001))
+        later = recv_n(mon, 1)
+        stats = hub.stats()
+    assert later[0].arbitration_id in (0x7F1, 0x001)
+    assert stats["drops"]["tx_discarded"] >= 1
+
+
+def test_full_receiver_drops_without_stalling_the_wire(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual", rx_buffer_bytes=32_768) as hub:
+        tx = open_bus(buses, sock, receive_own_messages=True)
+        reader = open_bus(buses, sock)
+        lazy = open_bus(buses, sock, name="lazy")  # never reads
+        n = 0
+        for _chunk in range(20):
+            for _ in range(10):
+                tx.send(std(0x100 + n % 16))
+                n += 1
+            recv_n(tx, 10)  # echoes: the wire went on
+            assert len(recv_n(reader, 10)) == 10
+        stats = read_hub_stats(sock)
+        lazy_stats = next(c for c in stats["clients"] if c["name"] == "lazy")
+        assert lazy_stats["rx_drops"] > 0 and lazy_stats["rx"] + lazy_stats["rx_drops"] == n
+        assert stats["drops"]["rx_overflow"] == lazy_stats["rx_drops"]
+        assert stats["frames"] == n
+        assert len(drain(lazy)) == lazy_stats["rx"]
+        # the lazy node learns how much it lost from the sequence numbers of what follows
+        tx.send(std(0x7FF))
+        assert recv_n(lazy, 1)[0].arbitration_id == 0x7FF
+        assert lazy.hub_drops == lazy_stats["rx_drops"]
+
+
+def test_malformed_datagrams_are_counted_not_fatal(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual") as hub:
+        mon = open_bus(buses, sock)
+        raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        raw.connect(sock)
+        raw.send(bytes.fromhex("23010000" "09000000") + bytes(8))  # len 9 on classic
+        raw.send(wire.pack(std(0x5)))
+        assert recv_n(mon, 1)[0].arbitration_id == 0x5
+        raw.close()
+        assert hub.stats()["malformed"] == 1
+
+
+def test_second_hub_on_same_path_is_refused(sock: str) -> None:
+    with Hub(sock, timing="virtual"):
+        with pytest.raises(HubError, match="already listening"):
+            Hub(sock).open()
+
+
+def test_bad_hub_parameters_are_named(sock: str) -> None:
+    with pytest.raises(HubError, match="timing"):
+        Hub(sock, timing="lockstep")
+    with pytest.raises(HubError, match="bitrate"):
+        Hub(sock, bitrate=0)
+
+
+# --- faults ----------------------------------------------------------------------------------
+def test_fault_spec_parsing() -> None:
+    cfg = FaultConfig.parse(["drop:0.01", "burst:0.001,20;delay:0.01,0.002", "corrupt:0.001",
+                             "errors:0.001 babble:0x001,5000", "busoff:3.0", "seed:7"])
+    assert cfg == FaultConfig(seed=7, drop_rate=0.01, burst_start=0.001, burst_length=20,
+                              delay_rate=0.01, delay_s=0.002, corrupt_rate=0.001,
+                              error_frame_rate=0.001, babble_id=1, babble_rate_hz=5000,
+                              bus_off_at_s=3.0)
+    assert cfg.active and not FaultConfig(seed=3).active
+
+
+@pytest.mark.parametrize(("spec", "named"), [
+    ("drop:1.5", "drop_rate"), ("drop", "drop:rate"), ("drop:x", "rate 'x'"),
+    ("burst:0.1", "length"), ("burst:0.1,0", "length"), ("delay:0.1,-1", "delay_s"),
+    ("babble:0x40000000,10", "babble_id"), ("babble:1,0", "babble_rate_hz"),
+    ("busoff:-1", "bus_off_at_s"), ("flood:1", "unknown kind"),
+])
+def test_fault_spec_errors_name_the_field(spec: str, named: str) -> None:
+    with pytest.raises(FaultSpecError, match=named):
+        FaultConfig.parse(spec)
+
+
+def _send_and_count(sock: str, buses: list[HubBus], n: int, chunk: int = 50) -> list[can.Message]:
+    tx = open_bus(buses, sock, receive_own_messages=True)
+    rx = open_bus(buses, sock)
+    got: list[can.Message] = []
+    for start in range(0, n, chunk):
+        for i in range(start, min(n, start + chunk)):
+            tx.send(std(0x100, 8))
+        recv_n(tx, min(chunk, n - start))  # own echoes arrive for dropped frames too
+        read_hub_stats(sock)  # barrier: the hub finished handing out this chunk
+        got += drain(rx)
+    return got
+
+
+def test_seeded_drop_rate_within_binomial_bounds(sock: str, buses: list[HubBus]) -> None:
+    n, p = 2000, 0.1
+    with Hub(sock, timing="virtual", faults=FaultConfig(seed=11, drop_rate=p)) as hub:
+        got = _send_and_count(sock, buses, n)
+        stats = hub.stats()
+    dropped = n - len(got)
+    sd = math.sqrt(n * p * (1 - p))
+    assert abs(dropped - n * p) < 5 * sd
+    assert stats["drops"]["fault"] == dropped == stats["faults"]["dropped"]
+    assert stats["frames"] == n  # dropped frames still occupied the wire
+
+
+def test_seeded_faults_are_reproducible(tmp_path: Path, buses: list[HubBus]) -> None:
+    results = []
+    for run in range(2):
+        path = str(tmp_path / f"r{run}.sock")
+        cfg = FaultConfig.parse("drop:0.2 seed:5")
+        with Hub(path, timing="virtual", faults=cfg):
+            results.append([m.timestamp for m in _send_and_count(path, buses, 200)])
+    assert results[0] == results[1] and 100 < len(results[0]) < 200
+
+
+def test_burst_loss_drops_consecutive_frames(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual", faults=FaultConfig(seed=1, burst_start=0.01,
+                                                         burst_length=20)) as hub:
+        got = _send_and_count(sock, buses, 1000)
+        stats = hub.stats()
+    lost = stats["faults"]["burst_dropped"]
+    assert lost == 1000 - len(got) and lost >= 20
+    gaps = [round((b.timestamp - a.timestamp) / 111e-6) - 1 for a, b in zip(got, got[1:])]
+    assert max(gaps) >= 20
+
+
+def test_bus_errors_make_error_frames_and_retransmit(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual", faults=FaultConfig(seed=2, error_frame_rate=0.05)) as hub:
+        tx = open_bus(buses, sock, receive_own_messages=True)
+        rx = open_bus(buses, sock)
+        for i in range(200):
+            tx.send(std(0x100, 8, ))
+            recv_n(tx, 1)
+        read_hub_stats(sock)
+        got = drain(rx)
+        stats = hub.stats()
+    errors = [m for m in got if m.is_error_frame]
+    data = [m for m in got if not m.is_error_frame]
+    assert len(data) == 200  # every frame arrives in the end: the controller retransmits
+    assert len(errors) == stats["faults"]["bus_errors"] == stats["retransmissions"] > 0
+    assert all(m.arbitration_id & (F.CAN_ERR_PROT | F.CAN_ERR_BUSERROR) for m in errors)
+    assert errors[0].data[2] == F.CAN_ERR_PROT_STUFF
+
+
+def test_corrupt_flips_one_payload_bit_for_receivers(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual", faults=FaultConfig(seed=3, corrupt_rate=0.2)) as hub:
+        tx = open_bus(buses, sock, receive_own_messages=True)
+        rx = open_bus(buses, sock)
+        bad = 0
+        for i in range(100):
+            tx.send(std(0x100, 8))
+            assert recv_n(tx, 1)[0].data == bytes(8)  # the sender's echo is intact
+            m = recv_n(rx, 1)[0]
+            flipped = sum(bin(b).count("1") for b in m.data)
+            assert flipped in (0, 1)
+            bad += flipped
+        assert bad == hub.stats()["faults"]["corrupted"] > 0
+
+
+def test_bus_off_sends_busoff_error_frame_then_silence(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual", faults=FaultConfig(bus_off_at_s=0.001)) as hub:
+        tx, rx = open_bus(buses, sock), open_bus(buses, sock)
+        for _ in range(20):
+            tx.send(std(0x100))
+        got = recv_n(rx, 11)
+        assert [m.is_error_frame for m in got] == [False] * 10 + [True]
+        assert got[-1].arbitration_id & F.CAN_ERR_BUSOFF
+        assert rx.state == can.BusState.ERROR
+        tx.send(std(0x101))
+        stats = read_hub_stats(sock)
+        assert drain(rx) == []
+    assert stats["bus_off"] and stats["drops"]["busoff"] == 11
+
+
+def test_bus_off_in_realtime_fires_on_its_own(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, faults=FaultConfig(bus_off_at_s=0.05)):
+        rx = open_bus(buses, sock)
+        msg = rx.recv(5.0)
+        assert msg is not None and msg.is_error_frame and msg.arbitration_id == F.CAN_ERR_BUSOFF
+
+
+def test_babbling_node_delays_lower_priority_traffic(sock: str, buses: list[HubBus]) -> None:
+    cfg = FaultConfig(babble_id=0x001, babble_rate_hz=5000)
+    with Hub(sock, faults=cfg) as hub:
+        tx, rx = open_bus(buses, sock), open_bus(buses, sock, can_filters=None)
+        for _ in range(20):
+            tx.send(std(0x100))
+        got: list[can.Message] = []
+        while sum(m.arbitration_id == 0x100 for m in got) < 20:
+            got += recv_n(rx, 1)
+        stats = hub.stats()
+    ours = [m for m in got if m.arbitration_id == 0x100]
+    first, last = ours[0].timestamp, ours[-1].timestamp
+    babble_between = [m for m in got if m.arbitration_id == 0x001 and first < m.timestamp < last]
+    assert len(babble_between) >= 5
+    assert last - first == pytest.approx(19 * 111e-6 + len(babble_between) * 111e-6, abs=1e-6) \
+        or last - first > 19 * 111e-6 + len(babble_between) * 111e-6
+    assert stats["faults"]["babble_frames"] >= len(babble_between)
+
+
+def test_delay_spike_holds_the_wire(sock: str, buses: list[HubBus]) -> None:
+    with Hub(sock, timing="virtual", faults=FaultConfig(seed=4, delay_rate=0.1,
+                                                         delay_s=0.002)) as hub:
+        got = _send_and_count(sock, buses, 200)
+        spikes = hub.stats()["faults"]["delay_spikes"]
+    assert len(got) == 200 and spikes > 0
+    assert got[-1].timestamp == pytest.approx(200 * 111e-6 + spikes * 0.002)
