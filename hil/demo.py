@@ -165,11 +165,15 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
 
     joints: list[dict[str, Any]] = []
     recording = summary.get("recording")
+    # the scenario's steady window (t > 2 s) does not exist in a short run: use its second half
+    steady_after = cfg.scenario.steady_after_s
+    if opts.duration_s < steady_after + 0.5:
+        steady_after = opts.duration_s / 2
     metrics: dict[str, Any] = {}
     if recording and Path(recording).exists():
         rec = read_recording(recording)
         c = rec.cycles
-        metrics = compute_metrics(c["t"], c["e"], c["tau_cmd"], c["k"], steady_after_s=cfg.scenario.steady_after_s)
+        metrics = compute_metrics(c["t"], c["e"], c["tau_cmd"], c["k"], steady_after_s=steady_after)
         for i, name in enumerate(cfg.joint_names):
             joints.append({"name": name, "rms_err_ss": metrics["rms_err_ss"][i], "max_err_ss": metrics["max_err_ss"][i],
                            "tv_per_s": metrics["tv_per_s"][i], "K_mean_ss": metrics["K_mean_ss"][i]})
@@ -188,6 +192,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
         "controller": cfg.controller.name,
         "clock": opts.clock,
         "joints": joints,
+        "steady_after_s": steady_after,
         "metrics": metrics,
         "loop": {k: loop[k] for k in ("rate_hz", "cycles", "late_us_p50", "late_us_p99", "late_us_max", "missed")}
         | {"compute_us_p50": loop["compute_us_p50"], "missing_frames": loop["missing_frames"]},

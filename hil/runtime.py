@@ -45,6 +45,14 @@ class FrameBuffer:
         self.rx_total = 0
         self.bits_total = 0
         self._bits: Callable[[Any], int] | None = None
+        self.sink: Any = None  # when set, a full buffer is handed over instead of overflowing
+
+    def flush(self) -> None:
+        """Hand the buffered frames to the sink (start-up traffic, or a cycle with many frames)."""
+        if self.count and self.sink is not None:
+            if not self.sink.submit_frames(self.rows, self.count):
+                self.overflow += self.count
+            self.count = 0
 
     def use_bit_counter(self, bits: Callable[[Any], int]) -> None:
         self._bits = bits
@@ -57,8 +65,10 @@ class FrameBuffer:
         if self._bits is not None:
             self.bits_total += self._bits(msg)
         if self.count >= self.rows.size:
-            self.overflow += 1
-            return
+            if self.sink is None:
+                self.overflow += 1
+                return
+            self.flush()
         row = self.rows[self.count]
         stamp = msg.timestamp
         row["stamp_ns"] = int(stamp * 1e9) if stamp else time.time_ns()
@@ -160,6 +170,8 @@ class ControlLoop:
         rec = self.record[0]
         period_ns = self.pacer.period_ns
         started = time.monotonic()
+        self.frames.sink = self.sink
+        self.frames.flush()  # start-up traffic (NMT, SDO, enable sequence) is recorded too
         self.pacer.start()
         k = 0
         progress_every = max(1, int(0.1 / dt))
@@ -212,8 +224,7 @@ class ControlLoop:
             rec["tau_ctrl"] = tau_ctrl
             rec["tau_cmd"] = self.tau_cmd
             self.sink.submit_cycle(rec)
-            if self.frames.count:
-                self.sink.submit_frames(self.frames.rows, self.frames.count)
+            self.frames.flush()
             res.late.add(late)
             res.compute.add(compute_ns)
             res.io.add(io_ns)

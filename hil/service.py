@@ -99,6 +99,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
     sink = RecordSink(len(cfg.joints), recorder=recorder, telemetry=telemetry, mode=opts.sink_mode)
     frames = FrameBuffer()
     frames.use_bit_counter(frame_bits)
+    frames.sink = sink
     groups = group_joints(cfg)
     buses: list[Any] = []
     cyclic: list[Any] = []
@@ -150,6 +151,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                 c.stop()
             except Exception as err:  # noqa: BLE001 - keep stopping the others, and say so
                 sink.submit_event("error", "stop", f"bus {c.name}: stop failed: {err}", time.time_ns())
+        frames.flush()  # the stop sequence's frames
         statuses = [s for c in cyclic for s in c.statuses()]
         counters = {c.name: dataclasses.asdict(c.counters) for c in cyclic}
         sink.submit_event("info", "finish", f"{result.cycles} cycles", time.time_ns())
