@@ -12,7 +12,7 @@ Variant implemented here (documented choices):
   at a finite rate with sgn |S| cannot stay below a band ~ dt·λ_max(M̂⁻¹)·K and ε smaller than
   that band would let K climb without end;
 - sw = sgn (the paper's) by default, sat(S/φ) as an option (φ default: stable_phi with K_max).
-Defaults: K̄ = 100, ε = 0.2 rad/s (above the sgn band at K ≈ 5 and 1 kHz), K_min = 1,
+Defaults: K̄ = 100, ε = 0.3 rad/s (about the sgn band dt·λ_max(M̂⁻¹)·K at K ≈ 5, 1 kHz, paper2dof), K_min = 1,
 K_init = 5, K_max = 50 N·m.
 """
 from __future__ import annotations
@@ -40,7 +40,7 @@ class PlestanParams:
 
     lam: VectorLike = 5.0
     K_bar: VectorLike = 100.0
-    eps: VectorLike = 0.2
+    eps: VectorLike = 0.3
     K_min: VectorLike = 1.0
     K_init: VectorLike = 5.0
     K_max: VectorLike = 50.0

@@ -78,15 +78,39 @@ def inverse_mass_bound(model: RobotModel) -> float:
     return worst
 
 
-def stable_phi(model: RobotModel, K_max: np.ndarray | float, dt: float, margin: float = 2.0) -> np.ndarray:
-    """Boundary-layer width per joint from dt·λ_max(M̂⁻¹)·K/φ < 2 (ISMC.md safeguard 5).
+def _joint_scaled_bound(model: RobotModel) -> tuple[np.ndarray, float]:
+    """w_i = max_q (M̂⁻¹)_ii and μ = max_q λ_max(W^-½ M̂⁻¹ W^-½) over the sampled configurations."""
+    inverses = [np.linalg.inv(model.mass_matrix(q)) for q in _sample_configurations(model)]
+    w = np.max([np.diag(m_inv) for m_inv in inverses], axis=0)
+    scale = 1.0 / np.sqrt(w)
+    mu = max(float(np.linalg.eigvalsh(scale[:, None] * m_inv * scale[None, :])[-1]) for m_inv in inverses)
+    return w, mu
+
+
+def stable_phi(
+    model: RobotModel, K_max: np.ndarray | float, dt: float, margin: float = 2.0, *, per_joint: bool = False
+) -> np.ndarray:
+    """Boundary-layer width per joint from the sampled-data rule (ISMC.md safeguard 5).
 
     Inside the layer the sampled loop is S⁺ ≈ (I − dt·M⁻¹·diag(K/φ)) S, stable when every
-    eigenvalue of dt·M⁻¹·diag(K/φ) is below 2; λ_max(M⁻¹ diag(d)) ≤ λ_max(M⁻¹)·max(d), so
-    φ_i = margin · dt · λ_max(M̂⁻¹) · K_max_i / 2 keeps the loop at 2/margin of the limit.
+    eigenvalue of dt·M⁻¹·diag(K/φ) is below 2.
+
+    Default (the rule as ISMC.md writes it): λ_max(M⁻¹ diag(d)) ≤ λ_max(M⁻¹)·max(d), so
+    φ_i = margin · dt · λ_max(M̂⁻¹) · K_max_i / 2 with λ_max(M̂⁻¹) the worst case over the
+    sampled joint range. One stiff direction (e.g. the yaw of an arm pointing up) then widens
+    every joint's layer.
+
+    ``per_joint=True``: the same eigenvalue condition met exactly for every sampled
+    configuration with a joint-wise scaling: φ_i = margin · dt · μ · w_i · K_max_i / 2 with
+    w_i = max (M̂⁻¹)_ii and μ = max λ_max(W^-½ M̂⁻¹ W^-½) (≤ n); each joint's layer then
+    follows its own worst inverse inertia.
     The margin also covers the gap between M̂ and the true M.
     """
     k = np.broadcast_to(np.asarray(K_max, dtype=float), (model.n_joints,))
-    phi = margin * dt * inverse_mass_bound(model) * k / 2.0
+    if per_joint:
+        w, mu = _joint_scaled_bound(model)
+        phi = margin * dt * mu * w * k / 2.0
+    else:
+        phi = margin * dt * inverse_mass_bound(model) * k / 2.0
     phi.setflags(write=False)
     return phi
