@@ -407,3 +407,55 @@ def test_canopen_master_configures_and_enables_emulated_drive(buses) -> None:
         network.sync.stop()
         if network.notifier is not None:
             network.notifier.stop(1.0)
+
+
+def test_heartbeat_consumer_trips_on_the_callers_clock(buses) -> None:
+    host, device = buses
+    group = Cia402DeviceGroup(device, make_joints((7,)))
+    step = Stepper(host, device, group)
+    step.write(7, 0x6060, 0, b"\x0a")
+    step.write(7, 0x1400, 5, b"\0\0")  # RPDO deadline off: only the heartbeat consumer acts
+    step.write(7, 0x1016, 1, ((127 << 16) | 100).to_bytes(4, "little"))  # master 127, 100 ms
+    step.send(0x000, codec.encode_nmt(NmtCommand.START, 7))
+    for controlword in (0x06, 0x07, 0x0F):
+        step.command(7, controlword, 100)
+    step.replies()
+    group.poll(0.5)  # not armed before the first master heartbeat
+    assert group.state_of(0) == S.OPERATION_ENABLED
+    step.now = 1.0
+    step.send(0x77F, codec.encode_heartbeat(NmtState.OPERATIONAL))
+    group.poll(1.099)
+    assert group.state_of(0) == S.OPERATION_ENABLED
+    group.poll(1.1)
+    assert group.state_of(0) == S.FAULT and group.torques()[0] == 0.0
+    emcy = [codec.decode_emcy(r.arbitration_id, r.data) for r in step.replies() if r.arbitration_id == 0x87]
+    assert [e.code for e in emcy] == [0x8130]
+
+
+def test_heartbeat_production_follows_0x1017_on_the_callers_clock(buses) -> None:
+    host, device = buses
+    group = Cia402DeviceGroup(device, make_joints((8,)))
+    step = Stepper(host, device, group)
+    step.replies()
+    step.write(8, 0x1017, 0, (20).to_bytes(2, "little"))
+    beats = []
+    for now in (0.0, 0.01, 0.02, 0.03, 0.04, 0.05):
+        group.poll(now)
+        beats += [(now, bytes(r.data)) for r in step.replies() if r.arbitration_id == 0x708]
+    assert beats == [(0.0, b"\x7f"), (0.02, b"\x7f"), (0.04, b"\x7f")]  # PRE-OPERATIONAL every 20 ms
+
+
+def test_host_heartbeat_keeps_the_drive_consumer_fed(buses) -> None:
+    host, device = buses
+    joints = make_joints((1,), heartbeat_consumer_ms=300, rpdo_watchdog_ms=0)
+    group = Cia402DeviceGroup(device, joints)
+    frames: list[int] = []
+    bus = Cia402Bus(host, joints, heartbeat_ms=50, frame_sink=lambda m, tx: tx and frames.append(m.arbitration_id))
+    with DeviceRunner(group, device, plant_formula) as runner:
+        bus.start(timeout=3.0)
+        assert 0x77F in frames  # the host's own heartbeat (master node 127)
+        assert bus.read_object(0, 0x1016, 1) == (127 << 16) | 300
+        # the host goes silent: the drive's heartbeat consumer faults it (0x6007 = 1)
+        runner.wait_for(lambda g: g.state_of(0) == S.FAULT, timeout=3.0)
+        assert group.torques()[0] == 0.0
+        bus.stop()
