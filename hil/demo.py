@@ -196,7 +196,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
         "metrics": metrics,
         "loop": {k: loop[k] for k in ("rate_hz", "cycles", "late_us_p50", "late_us_p99", "late_us_max", "missed")}
         | {"compute_us_p50": loop["compute_us_p50"], "missing_frames": loop["missing_frames"]},
-        "bus": {"load": bus["load"], "frames_tx": bus["frames_tx"], "frames_rx": bus["frames_rx"],
+        "bus": {"load": bus["load"], "loads": bus.get("loads"), "frames_tx": bus["frames_tx"], "frames_rx": bus["frames_rx"],
                 "hub_load": hub_loads or None},
         "recording": recording,
         "telemetry": summary.get("telemetry"),

@@ -44,6 +44,7 @@ class FrameBuffer:
         self.tx_total = 0
         self.rx_total = 0
         self.bits_total = 0
+        self.bits_by_bus = np.zeros(256, dtype=np.int64)
         self._bits: Callable[[Any], int] | None = None
         self.sink: Any = None  # when set, a full buffer is handed over instead of overflowing
 
@@ -63,7 +64,9 @@ class FrameBuffer:
         else:
             self.rx_total += 1
         if self._bits is not None:
-            self.bits_total += self._bits(msg)
+            bits = self._bits(msg)
+            self.bits_total += bits
+            self.bits_by_bus[bus_index] += bits
         if self.count >= self.rows.size:
             if self.sink is None:
                 self.overflow += 1

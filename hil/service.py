@@ -167,8 +167,10 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
 def loop_summary(cfg: HilConfig, opts: RunOptions, res: LoopResult, frames: FrameBuffer, counters: dict[str, Any],
                  statuses: list[Any], sink_stats: Any, recording: str | None, exit_code: int) -> dict[str, Any]:
     rate = cfg.controller.rate_hz
-    sim_time = res.cycles / rate
-    bus_time = frames.bits_total / max(1, cfg.buses[0].bitrate)
+    run_time = max(res.cycles / rate, 1e-9)
+    # load as the controller saw it: the bit time of every frame on each wire / run time
+    # (start-up SDO traffic included, so short runs read slightly high)
+    loads = {b.name: float(frames.bits_by_bus[i]) / b.bitrate / run_time for i, b in enumerate(cfg.buses)}
     return {
         "exit_code": exit_code,
         "stop_reason": res.stop_reason.name,
@@ -188,8 +190,8 @@ def loop_summary(cfg: HilConfig, opts: RunOptions, res: LoopResult, frames: Fram
             "missing_frames": res.missing_frames,
         },
         "bus": {
-            # load as the controller saw it: bit time of every frame on the wire / run time
-            "load": bus_time / max(sim_time, 1e-9) / max(1, len(cfg.buses)),
+            "load": max(loads.values()),
+            "loads": loads,
             "frames_tx": frames.tx_total,
             "frames_rx": frames.rx_total,
             "counters": counters,
