@@ -1,0 +1,281 @@
+"""Offline simulation: a scenario's arm under a named controller, without CAN.
+
+The same :class:`virtual_bus.arm.ArmPlant` the plant emulator runs and the same controller
+objects the HIL loop steps (built by :func:`controller.registry.make_controller`), joined by a
+zero-order hold at the control rate: at tick k the controller sees (q, q̇) at t_k and its
+torque is held over [t_k, t_k+1) while the plant integrates in sub-steps of at most 0.1 ms.
+
+What the wire adds in the HIL loop can be switched on so the fidelity comparison is honest
+(:class:`SimOptions`): a delay of whole periods between measurement and applied torque, and
+quantization of positions, velocities and torques (encoder counts, PDO/MIT resolutions).
+Everything is deterministic: the same inputs give bit-identical results.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from controller.base import Measurement
+from controller.errors import ControllerError
+from controller.model import RobotModel
+from controller.registry import make_controller, params_dict
+from hil.errors import HilError
+from hil.plant_main import build_plant, scenario_reference
+from hil.scenario import Scenario, load_scenario
+from virtual_bus.errors import VirtualBusError
+
+Override = float | list[float] | str
+
+
+class SimError(HilError):
+    """A simulation cannot be set up: unknown controller, bad --set key or value, bad option."""
+
+    exit_code = 2
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """How the run departs from the ideal sampled loop (defaults: none of the wire's effects).
+
+    delay_periods: torque computed at tick k is applied over tick k + delay_periods (zero before).
+    q_quantum / dq_quantum / tau_quantum: measurement and command resolution [rad, rad/s, N·m]
+      per joint or one for all (0 = none): values are rounded to the nearest multiple.
+    torque_limit: applied torque is clipped to ±this [N·m] (None: the plant URDF's effort limits,
+      what the drives would enforce).
+    duration_s: None = the scenario's; substep_s: None = the scenario's plant sub-step.
+    """
+
+    duration_s: float | None = None
+    delay_periods: int = 0
+    q_quantum: float | Sequence[float] = 0.0
+    dq_quantum: float | Sequence[float] = 0.0
+    tau_quantum: float | Sequence[float] = 0.0
+    torque_limit: float | Sequence[float] | None = None
+    substep_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
+            raise SimError(f"duration must be finite and > 0 s, got {self.duration_s}")
+        if not (isinstance(self.delay_periods, int) and 0 <= self.delay_periods <= 100):
+            raise SimError(f"delay_periods must be an integer in [0, 100], got {self.delay_periods!r}")
+        if self.substep_s is not None and not (1e-6 <= self.substep_s <= 1e-4):
+            raise SimError(f"substep_s must be in [1e-6, 1e-4] s (ISMC.md: plant step <= 0.1 ms), got {self.substep_s}")
+        for name in ("q_quantum", "dq_quantum", "tau_quantum"):
+            arr = np.asarray(getattr(self, name), dtype=float)
+            if not (np.all(np.isfinite(arr)) and np.all(arr >= 0.0)):
+                raise SimError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        def plain(v: Any) -> Any:
+            return v if v is None or isinstance(v, (int, float)) else [float(x) for x in v]
+
+        return {"delay_periods": self.delay_periods, "q_quantum": plain(self.q_quantum),
+                "dq_quantum": plain(self.dq_quantum), "tau_quantum": plain(self.tau_quantum),
+                "torque_limit": plain(self.torque_limit)}
+
+
+@dataclass(frozen=True, eq=False)
+class SimResult:
+    """Time series (one row per control tick) and the run's description.
+
+    tau is the torque the controller commanded (after the torque limit, before delay and
+    quantization): what the HIL loop records as tau_cmd and what the metrics judge.
+    """
+
+    scenario: str
+    controller: str
+    label: str
+    params: dict[str, object]
+    dt: float
+    t: np.ndarray
+    q: np.ndarray
+    q_d: np.ndarray
+    e: np.ndarray
+    s: np.ndarray
+    k: np.ndarray
+    integral: np.ndarray
+    tau: np.ndarray
+    options: dict[str, Any]
+    wall_s: float
+    failure: str | None = None  # why the run stopped early (divergence), None if it completed
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.q.shape[1])
+
+    def to_json(self) -> dict[str, Any]:
+        """The `hil sim --json` object."""
+        return {
+            "metrics": self.metrics, "params": self.params, "controller": self.controller, "label": self.label,
+            "scenario": self.scenario,
+            "sim": {"dt": self.dt, "duration_s": float(self.t[-1] + self.dt) if self.t.size else 0.0,
+                    "ticks": int(self.t.size), **self.options},
+            "failure": self.failure, "wall_s": self.wall_s,
+        }
+
+
+def json_safe(value: Any) -> Any:
+    """NaN/inf -> None (strict JSON), recursively."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+# --- --set parsing ---------------------------------------------------------------------------
+
+
+def parse_value(text: str) -> Override:
+    """'5' -> 5.0; '5,6,7' -> [5, 6, 7]; anything else (e.g. 'window') stays a string."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        numbers = [float(p) for p in parts]
+    except ValueError:
+        if len(parts) > 1:
+            raise SimError(f"value {text!r} mixes numbers and words (per-joint values are comma-separated numbers)") from None
+        return text.strip()
+    return numbers[0] if len(numbers) == 1 else numbers
+
+
+def parse_sets(items: Sequence[str]) -> dict[str, Override]:
+    """['lambda=5', 'K0=5,6'] -> {'lambda': 5.0, 'K0': [5.0, 6.0]}.
+
+    :raises SimError: an item without '=', an empty key or value, a key given twice.
+    """
+    out: dict[str, Override] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key, value = key.strip(), value.strip()
+        if not sep or not key or not value:
+            raise SimError(f"--set {item!r}: expected key=value, e.g. lambda=5 or K0=5,5,3")
+        if key in out:
+            raise SimError(f"--set {key}: given twice")
+        out[key] = parse_value(value)
+    return out
+
+
+# --- building and running --------------------------------------------------------------------
+
+
+def controller_overrides(scenario: Scenario, name: str | None, sets: Mapping[str, Override]) -> tuple[str, dict[str, Override]]:
+    """The controller name and its overrides: the scenario's [controller] params apply to the
+    scenario's own controller only; --set values win over them."""
+    chosen = name or scenario.controller
+    base = dict(scenario.controller_params) if chosen == scenario.controller else {}
+    return chosen, {**base, **dict(sets)}
+
+
+def build_controller(scenario: Scenario, name: str, overrides: Mapping[str, Override]) -> Any:
+    """The controller on the scenario's own model estimate (URDF + mass scale), for dt.
+
+    :raises SimError: unknown controller, key it does not take, bad value (message from the registry).
+    """
+    try:
+        model = RobotModel.from_urdf(scenario.model_urdf, mass_scale=scenario.model_mass_scale)
+        return make_controller(name, model, scenario.dt, overrides)
+    except ControllerError as err:
+        raise SimError(str(err)) from err
+
+
+def _per_joint(name: str, value: float | Sequence[float] | None, n: int) -> np.ndarray | None:
+    if value is None:
+        return None
+    arr = np.array(value, dtype=float).reshape(-1)
+    if arr.size == 1:
+        arr = np.full(n, arr[0])
+    if arr.size != n:
+        raise SimError(f"{name} has {arr.size} values; the scenario has {n} joints (give 1 or {n})")
+    return arr
+
+
+def _quantize(x: np.ndarray, quantum: np.ndarray | None) -> np.ndarray:
+    if quantum is None:
+        return x
+    return np.where(quantum > 0.0, np.round(x / np.where(quantum > 0.0, quantum, 1.0)) * quantum, x)
+
+
+def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: Mapping[str, Override] | None = None,
+            options: SimOptions | None = None, *, label: str | None = None, metrics: bool = True) -> SimResult:
+    """Simulate ``scenario`` under ``controller`` (default: the scenario's) with ``overrides``.
+
+    A run whose plant or controller stops producing finite numbers ends early with
+    ``failure`` set; the series and metrics then cover what ran.
+    :raises SimError: bad controller name, parameter, option or scenario.
+    """
+    s = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    opts = options or SimOptions()
+    name, params_in = controller_overrides(s, controller, overrides or {})
+    ctrl = build_controller(s, name, params_in)
+    plant = build_plant(s)
+    if opts.substep_s is not None:
+        plant.substep_s = float(opts.substep_s)
+    n, dt = s.n_joints, s.dt
+    reference = scenario_reference(s)
+    duration = opts.duration_s if opts.duration_s is not None else s.duration_s
+    ticks = max(1, int(round(duration / dt)))
+    limit = _per_joint("torque_limit", opts.torque_limit, n)
+    if limit is None:
+        limit = plant.model.effort_limits
+    q_quantum = _per_joint("q_quantum", opts.q_quantum, n) if np.any(np.asarray(opts.q_quantum)) else None
+    dq_quantum = _per_joint("dq_quantum", opts.dq_quantum, n) if np.any(np.asarray(opts.dq_quantum)) else None
+    tau_quantum = _per_joint("tau_quantum", opts.tau_quantum, n) if np.any(np.asarray(opts.tau_quantum)) else None
+
+    rows = {key: np.full((ticks, n), np.nan) for key in ("q", "q_d", "e", "s", "k", "integral", "tau")}
+    t_axis = np.arange(ticks) * dt
+    pending = [np.zeros(n)] * opts.delay_periods  # torques on their way to the drives
+    state = ctrl.initial_state()
+    failure: str | None = None
+    started = time.perf_counter()
+    done = ticks
+    for k in range(ticks):
+        t = float(t_axis[k])
+        q, dq = plant.q, plant.dq
+        ref = reference.at(t)
+        meas = Measurement(_quantize(q, q_quantum), _quantize(dq, dq_quantum))
+        try:
+            tau_ctrl, state = ctrl.step(state, meas, ref, dt)
+        except ControllerError as err:
+            failure, done = f"controller failed at t={t:.4f} s: {err}", k
+            break
+        if not np.all(np.isfinite(tau_ctrl)):
+            failure, done = f"controller torque became non-finite at t={t:.4f} s", k
+            break
+        tau_cmd = np.clip(tau_ctrl, -limit, limit)
+        rows["q"][k], rows["q_d"][k], rows["tau"][k] = q, ref.q, tau_cmd
+        rows["e"][k], rows["s"][k], rows["k"][k], rows["integral"][k] = state.e, state.s, state.k, state.integral
+        if pending:
+            pending.append(tau_cmd)
+            tau_cmd = pending.pop(0)
+        try:
+            plant.advance_to((k + 1) * dt, _quantize(tau_cmd, tau_quantum))
+        except VirtualBusError as err:
+            failure, done = f"plant diverged: {err}", k + 1
+            break
+    wall = time.perf_counter() - started
+    series = {key: value[:done] for key, value in rows.items()}
+    result = SimResult(
+        scenario=s.name, controller=name, label=label or name, params=params_dict(ctrl), dt=dt, t=t_axis[:done],
+        options={**opts.to_dict(), "substep_s": plant.substep_s, "torque_limit": [float(x) for x in limit]},
+        wall_s=wall, failure=failure, **series,
+    )
+    if metrics:
+        object.__setattr__(result, "metrics", sim_metrics(result, s.steady_after_s))
+    return result
+
+
+def sim_metrics(result: SimResult, steady_after_s: float) -> dict[str, Any]:
+    """ISMC.md's metrics of a run (controller.metrics, the same function the demo uses)."""
+    from controller.metrics import compute_metrics
+
+    if result.t.size < 2:
+        return {}
+    return compute_metrics(result.t, result.e, result.tau, result.k, steady_after_s=steady_after_s)
