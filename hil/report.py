@@ -1,0 +1,263 @@
+"""`hil report RUN.mcap --out DIR`: PNG plots and a markdown summary of one recorded run.
+
+Reads the run with hil.readback (so a truncated recording still reports, and says so), plots
+with matplotlib's object API (``Figure``, no pyplot global state, no display needed), and
+computes per-joint metrics with controller.metrics.compute_metrics (the same numbers as
+``hil demo --json``). Bus load is bit time on the wire per time bin: each recorded frame's
+length comes from virtual_bus.timing (the kernel's can_frame_bits count, CAN FD phases at
+their own rates), divided by the bus bit rate (from the run's config when it can be found,
+else ``--bitrate``, else 1 Mbit/s, and the summary says which).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.errors import HilError
+from hil.readback import Recording, read_recording
+from hil.record import FRAME_FLAG_BRS, FRAME_FLAG_ERROR, FRAME_FLAG_EXTENDED, FRAME_FLAG_FD, FRAME_FLAG_REMOTE
+from hil.telemetry import LogLevel
+
+DEFAULT_BITRATE = 1_000_000.0
+DEFAULT_DATA_BITRATE = 5_000_000.0
+DEFAULT_STEADY_AFTER_S = 2.0
+#: At most this many points per plotted line (a stride, not a resampling: each point is a real cycle).
+MAX_PLOT_POINTS = 20_000
+PERCENTILES = (50, 90, 99, 99.9)
+PLOTS = {"tracking_error": "tracking_error.png", "torque": "torque.png", "gain": "gain.png",
+         "lateness": "lateness.png", "bus_load": "bus_load.png"}
+
+
+def _run_config(rec: Recording) -> Any | None:
+    """The service config the run was started with, if its path is in the metadata and still loads."""
+    path = rec.metadata.get("hil.run", {}).get("config")
+    if not path or not os.path.isfile(path):
+        return None
+    try:
+        from hil.config import load_config
+
+        return load_config(path)
+    except (HilError, OSError, ValueError):
+        return None
+
+
+def frame_seconds(frames: np.ndarray, bitrate: float, data_bitrate: float) -> np.ndarray:
+    """Seconds each FRAME_DTYPE row occupied its bus (nominal bit stuffing), computed once per frame kind."""
+    from virtual_bus.timing import ERROR_FRAME_BITS, duration_s
+
+    flags = frames["flags"].astype(np.int64)
+    fd = (flags & FRAME_FLAG_FD) != 0
+    length = np.where(fd, frames["dlc"], np.where((flags & FRAME_FLAG_REMOTE) != 0, 0, np.minimum(frames["dlc"], 8)))
+    kind = (flags & (FRAME_FLAG_FD | FRAME_FLAG_EXTENDED | FRAME_FLAG_BRS | FRAME_FLAG_ERROR)) * 256 + length
+    out = np.zeros(len(frames))
+    for k in np.unique(kind):
+        f, n = int(k) // 256, int(k) % 256
+        if f & FRAME_FLAG_ERROR:
+            sec = ERROR_FRAME_BITS / bitrate
+        else:
+            sec = duration_s(bool(f & FRAME_FLAG_FD), bool(f & FRAME_FLAG_EXTENDED), n, bool(f & FRAME_FLAG_BRS),
+                             bitrate, data_bitrate)
+        out[kind == k] = sec
+    return out
+
+
+def _rates(rec: Recording, cfg: Any | None, bitrate: float | None) -> tuple[list[tuple[float, float]], str]:
+    names = rec.bus_names or ["bus0"]
+    if bitrate is not None:
+        return [(float(bitrate), DEFAULT_DATA_BITRATE)] * len(names), f"--bitrate {int(bitrate)} bit/s"
+    if cfg is not None:
+        by_name = {b.name: b for b in cfg.buses}
+        if all(n in by_name for n in names):
+            return [(float(by_name[n].bitrate), float(by_name[n].data_bitrate)) for n in names], f"run config {cfg.path}"
+    return [(DEFAULT_BITRATE, DEFAULT_DATA_BITRATE)] * len(names), f"default {int(DEFAULT_BITRATE)} bit/s (config not found)"
+
+
+def bus_load(rec: Recording, rates: Sequence[tuple[float, float]], bin_s: float) -> dict[str, Any]:
+    """Per bus: load per time bin (fraction of wire time), mean load over the run, frame counts."""
+    c = rec.cycles
+    t = c["t"]
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1e-3
+    span = float(t[-1] - t[0]) + dt if len(t) else 0.0
+    fr = rec.frames
+    ft = np.interp(fr["cycle"].astype(float), c["seq"].astype(float), t) if len(t) and len(fr) else np.zeros(len(fr))
+    n_bins = max(1, int(math.ceil(span / bin_s))) if span > 0 else 1
+    edges = (t[0] if len(t) else 0.0) + np.arange(n_bins + 1) * bin_s
+    out: dict[str, Any] = {"bin_s": bin_s, "edges": edges, "span_s": span, "buses": {}}
+    for i, name in enumerate(rec.bus_names or ["bus0"]):
+        sel = fr["bus"] == i
+        secs = frame_seconds(fr[sel], *rates[i])
+        per_bin, _ = np.histogram(ft[sel], bins=edges, weights=secs)
+        widths = np.minimum(edges[1:], edges[0] + span) - edges[:-1]
+        out["buses"][name] = {
+            "load": per_bin / np.where(widths > 0, widths, bin_s), "mean": float(secs.sum() / span) if span else 0.0,
+            "frames_tx": int((fr["tx"][sel] == 1).sum()), "frames_rx": int((fr["tx"][sel] == 0).sum()),
+            "bitrate": rates[i][0]}
+    return out
+
+
+def timing_stats(rec: Recording) -> dict[str, dict[str, float]]:
+    """Percentiles [µs] of wake-up lateness, I/O and compute time over every recorded cycle."""
+    c = rec.cycles
+    out = {}
+    for field in ("late_ns", "io_ns", "compute_ns"):
+        v = c[field].astype(float) / 1e3
+        out[field] = {f"p{p:g}": float(np.percentile(v, p)) for p in PERCENTILES} | {"max": float(v.max())}
+    return out
+
+
+def _stride(n: int) -> int:
+    return max(1, int(math.ceil(n / MAX_PLOT_POINTS)))
+
+
+def _joint_plot(path: Path, t: np.ndarray, series: dict[str, np.ndarray], names: list[str], ylabel: str,
+                title: str) -> None:
+    from matplotlib.figure import Figure
+
+    n = len(names)
+    fig = Figure(figsize=(10, 2.2 * n + 0.8), layout="constrained")
+    axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+    step = _stride(len(t))
+    for j, ax in enumerate(axes):
+        for label, values in series.items():
+            ax.plot(t[::step], values[::step, j], label=label, linewidth=0.8)
+        ax.set_ylabel(f"{names[j]}\n{ylabel}")
+        ax.grid(True, alpha=0.3)
+        if len(series) > 1:
+            ax.legend(loc="upper right", fontsize="small")
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(title)
+    fig.savefig(path, dpi=100)
+
+
+def _plots(out: Path, rec: Recording, load: dict[str, Any]) -> dict[str, str]:
+    from matplotlib.figure import Figure
+
+    c, names = rec.cycles, rec.joint_names
+    t = c["t"]
+    _joint_plot(out / PLOTS["tracking_error"], t, {"e = q − q_d": c["e"]}, names, "[rad]", "tracking error")
+    _joint_plot(out / PLOTS["torque"], t, {"τ cmd (sent)": c["tau_cmd"], "τ ctrl (asked)": c["tau_ctrl"],
+                                           "τ measured": c["tau_meas"]}, names, "[N·m]", "joint torque")
+    _joint_plot(out / PLOTS["gain"], t, {"K": c["k"]}, names, "K", "switching gain K"
+                + (" (this controller has none)" if np.isnan(c["k"]).all() else ""))
+    fig = Figure(figsize=(8, 4), layout="constrained")
+    ax = fig.subplots()
+    late_us = c["late_ns"].astype(float) / 1e3
+    ax.hist(late_us, bins=100, log=True)
+    for p, style in ((50, "--"), (99, ":")):
+        v = float(np.percentile(late_us, p))
+        ax.axvline(v, color="k", linestyle=style, linewidth=0.8, label=f"p{p} = {v:.1f} µs")
+    ax.legend(loc="upper right")
+    ax.set_xlabel("wake-up lateness [µs]")
+    ax.set_ylabel("cycles")
+    ax.set_title(f"loop lateness ({len(late_us)} cycles, {int(c['overrun'].sum())} overruns)")
+    fig.savefig(out / PLOTS["lateness"], dpi=100)
+    fig = Figure(figsize=(10, 3.5), layout="constrained")
+    ax = fig.subplots()
+    centres = load["edges"][:-1] + load["bin_s"] / 2
+    for name, b in load["buses"].items():
+        ax.step(centres, b["load"] * 100, where="mid", label=f"{name} (mean {b['mean'] * 100:.1f} %)")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(f"load [%] per {load['bin_s'] * 1e3:g} ms")
+    ax.set_ylim(bottom=0)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right")
+    ax.set_title("bus load (bit time of recorded frames / bin)")
+    fig.savefig(out / PLOTS["bus_load"], dpi=100)
+    return dict(PLOTS)
+
+
+def _cell(v: Any, spec: str = ".6g") -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "—"
+    if isinstance(v, float):
+        return format(v, spec)
+    return str(v).replace("|", "\\|").replace("\n", " ")
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in rows]
+    return lines + [""]
+
+
+METRIC_COLUMNS = ("rms_err_ss", "max_err_ss", "max_err", "settle_time", "tv_per_s", "u_rms", "u_max",
+                  "K_mean_ss", "K_max")
+
+
+def make_report(recording: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, bitrate: float | None = None,
+                steady_after_s: float | None = None, bin_s: float = 0.1) -> dict[str, Any]:
+    """Write report.md, report.json and the PNGs of PLOTS into out_dir; return what was written.
+
+    :raises HilError: the recording cannot be read or has fewer than 2 complete cycles.
+    """
+    if bin_s <= 0:
+        raise HilError(f"--bin: {bin_s} must be > 0 seconds")
+    rec = read_recording(recording)
+    if len(rec.cycles) < 2:
+        raise HilError(f"{rec.path}: only {len(rec.cycles)} complete cycle(s) recorded; nothing to report")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = _run_config(rec)
+    run = rec.metadata.get("hil.run", {})
+    if steady_after_s is None:
+        steady_after_s = cfg.scenario.steady_after_s if cfg is not None else DEFAULT_STEADY_AFTER_S
+    rates, rate_source = _rates(rec, cfg, bitrate)
+    load = bus_load(rec, rates, bin_s)
+    timing = timing_stats(rec)
+    c = rec.cycles
+    try:
+        from controller.metrics import compute_metrics
+
+        metrics: dict[str, Any] | None = compute_metrics(c["t"], c["e"], c["tau_cmd"], c["k"],
+                                                         steady_after_s=steady_after_s)
+    except ImportError:
+        metrics = None
+    plots = _plots(out, rec, load)
+
+    started = int(c["stamp_ns"][0])
+    md = [f"# Run report: {rec.robot}", "", f"Recording: `{rec.path}`", ""]
+    info = [("robot", rec.robot), ("scenario", run.get("scenario")), ("controller", run.get("controller")),
+            ("clock", run.get("clock")), ("rate [Hz]", run.get("rate_hz")), ("config", run.get("config")),
+            ("joints", ", ".join(rec.joint_names)), ("buses", ", ".join(rec.bus_names)),
+            ("cycles", len(c)), ("seq", f"{int(c['seq'][0])} … {int(c['seq'][-1])}"),
+            ("duration [s]", float(c["t"][-1] - c["t"][0])), ("started (unix ns)", started),
+            ("complete file", "yes" if rec.complete else f"no (truncated: {rec.error or 'no footer'})"),
+            ("gaps", ", ".join(f"{s}+{n}" for s, n in rec.gaps()) or "none"),
+            ("torque-limited cycles", int(((c["flags"] & 0x02) != 0).sum())),
+            ("hil version", rec.metadata.get("hil.versions", {}).get("hil"))]
+    md += ["## Run", ""] + _table(("field", "value"), info)
+    if metrics is not None:
+        md += [f"## Per-joint metrics (steady state after {steady_after_s:g} s)", ""]
+        md += _table(("joint", *METRIC_COLUMNS),
+                     [(name, *(metrics[m][j] if isinstance(metrics[m], list) else metrics[m] for m in METRIC_COLUMNS))
+                      for j, name in enumerate(rec.joint_names)])
+    else:
+        md += ["## Per-joint metrics", "", "controller.metrics is not available in this installation.", ""]
+    md += ["## Loop timing [µs]", ""]
+    md += _table(("quantity", *(f"p{p:g}" for p in PERCENTILES), "max"),
+                 [(field.removesuffix("_ns"), *timing[field].values()) for field in timing])
+    md += [f"Overruns: {int(c['overrun'].sum())} · cycles with missing feedback: {int((c['missing'] > 0).sum())}", ""]
+    md += [f"## Bus load (bit rate: {rate_source})", ""]
+    md += _table(("bus", "bitrate [bit/s]", "mean load [%]", f"max load per {bin_s * 1e3:g} ms [%]", "frames tx",
+                  "frames rx"),
+                 [(name, int(b["bitrate"]), b["mean"] * 100, float(b["load"].max()) * 100, b["frames_tx"], b["frames_rx"])
+                  for name, b in load["buses"].items()])
+    md += [f"## Events ({len(rec.events)})", ""]
+    md += _table(("t [s]", "level", "name", "message"),
+                 [((int(e["stamp_ns"]) - started) / 1e9, LogLevel(int(e["level"])).name, e["name"], e["message"])
+                  for e in rec.events])
+    md += ["## Plots", ""] + [f"![{k}]({v})" for k, v in plots.items()] + [""]
+    summary = out / "report.md"
+    summary.write_text("\n".join(md))
+    result = {"summary": str(summary), "plots": {k: str(out / v) for k, v in plots.items()}, "metrics": metrics,
+              "timing_us": timing, "steady_after_s": steady_after_s, "bitrate_source": rate_source,
+              "bus": {n: {k: v for k, v in b.items() if k != "load"} for n, b in load["buses"].items()},
+              "cycles": len(c), "events": len(rec.events), "complete": rec.complete}
+    (out / "report.json").write_text(json.dumps(result, indent=2, default=float))
+    return result

@@ -1,0 +1,106 @@
+"""hil report on a real MCAP file written by McapRecorder: PNGs are PNGs, the markdown tables
+carry the numbers computed independently from the records."""
+from __future__ import annotations
+
+import re
+
+import can
+import numpy as np
+import pytest
+
+from controller.metrics import compute_metrics
+from hil.cli import main
+from hil.errors import HilError
+from hil.recording import McapRecorder
+from hil.report import PLOTS, make_report
+from virtual_bus.timing import frame_bits
+
+from _hil_records import make_cycles, make_frames
+
+JOINTS = ["j1", "j2", "j3"]
+BUSES = ["can0", "can1"]
+N = 3000
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture
+def run_mcap(tmp_path):
+    path = tmp_path / "run.mcap"
+    cycles = make_cycles(N, len(JOINTS))
+    cycles["e"][:, 2] *= 3.0
+    cycles["late_ns"][::500] = 250_000  # a few big misses the histogram and p99.9 must show
+    frames = make_frames(cycles, len(JOINTS), n_buses=2)
+    with McapRecorder(path, robot="arm", joint_names=JOINTS, bus_names=BUSES,
+                      metadata={"scenario": "sine", "controller": "ismc", "clock": "lockstep", "rate_hz": "1000"}) as rec:
+        rec.write_event("info", "start", "starting 2 bus(es)", int(cycles["stamp_ns"][0]))
+        for start in range(0, N, 100):
+            rec.write_cycles(cycles[start:start + 100], frames[(frames["cycle"] >= start) & (frames["cycle"] < start + 100)])
+        rec.write_event("warning", "supervisor", "torque | limited on j2", int(cycles["stamp_ns"][1500]))
+    return path, cycles, frames
+
+
+def _md_table(text: str, heading: str) -> list[list[str]]:
+    block = text.split(heading, 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in block.splitlines() if line.startswith("|")]
+    return [[c.strip() for c in re.split(r"(?<!\\)\|", r)[1:-1]] for r in rows[2:]]
+
+
+def test_report_plots_and_summary(run_mcap, tmp_path):
+    path, cycles, frames = run_mcap
+    out = tmp_path / "report"
+    result = make_report(path, out, bitrate=500_000, steady_after_s=1.0)
+    for name in PLOTS.values():
+        data = (out / name).read_bytes()
+        assert data[:8] == PNG and len(data) > 5000, name
+    text = (out / "report.md").read_text()
+
+    metrics = compute_metrics(cycles["t"], cycles["e"], cycles["tau_cmd"], cycles["k"], steady_after_s=1.0)
+    rows = _md_table(text, "## Per-joint metrics")
+    assert [r[0] for r in rows] == JOINTS
+    for j, row in enumerate(rows):
+        assert float(row[1]) == pytest.approx(metrics["rms_err_ss"][j], rel=1e-3)
+        assert float(row[2]) == pytest.approx(metrics["max_err_ss"][j], rel=1e-3)
+    assert float(rows[2][1]) > float(rows[0][1])  # joint 3 error was scaled up
+
+    timing = {r[0]: r for r in _md_table(text, "## Loop timing")}
+    late_us = cycles["late_ns"] / 1e3
+    assert float(timing["late"][1]) == pytest.approx(np.percentile(late_us, 50), rel=1e-3)
+    assert float(timing["late"][-1]) == pytest.approx(250.0)
+    assert float(timing["compute"][-1]) == pytest.approx(cycles["compute_ns"].max() / 1e3)
+
+    # bus load from an independent count: python-can Messages through frame_bits
+    span = N * 1e-3
+    bus = {r[0]: r for r in _md_table(text, "## Bus load")}
+    for b, name in enumerate(BUSES):
+        sel = frames[frames["bus"] == b]
+        bits = sum(frame_bits(can.Message(arbitration_id=int(f["can_id"]), is_extended_id=bool(f["flags"] & 1),
+                                          data=bytes(f["data"][: f["dlc"]]))) for f in sel)
+        assert float(bus[name][2]) == pytest.approx(bits / 500_000 / span * 100, rel=1e-3)
+        assert int(bus[name][4]) == int((sel["tx"] == 1).sum()) and int(bus[name][5]) == int((sel["tx"] == 0).sum())
+    assert "--bitrate 500000" in text
+
+    events = _md_table(text, "## Events")
+    assert [e[1] for e in events] == ["INFO", "WARNING"]
+    assert events[1][3] == "torque \\| limited on j2" and float(events[1][0]) == pytest.approx(1.5)
+    run = {r[0]: r[1] for r in _md_table(text, "## Run")}
+    assert run["scenario"] == "sine" and run["cycles"] == str(N) and run["complete file"] == "yes"
+    assert result["cycles"] == N and (out / "report.json").exists()
+
+
+def test_cli_report(run_mcap, tmp_path, capsys):
+    path, _, _ = run_mcap
+    assert main(["report", str(path), "--out", str(tmp_path / "r")]) == 0
+    assert capsys.readouterr().out.strip().endswith("report.md")
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "default 1000000 bit/s (config not found)" in text  # no config in the metadata: says so
+
+
+def test_report_refuses_what_it_cannot_read(tmp_path):
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(HilError):
+        make_report(bad, tmp_path / "r")
+    empty = tmp_path / "empty.mcap"
+    McapRecorder(empty, robot="arm", joint_names=JOINTS).finish()
+    with pytest.raises(HilError, match="nothing to report"):
+        make_report(empty, tmp_path / "r2")
