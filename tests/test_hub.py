@@ -180,12 +180,13 @@ def test_raw_client_vanishing_with_queued_frames(sock: str, buses: list[HubBus])
         for arb in (0x7F0, 0x7F1, 0x7F2):
             raw.send(wire.pack(std(arb)))
         assert recv_n(mon, 1)[0].arbitration_id == 0x7F0
-        raw.close()  # mid-run, with frames still queued
+        raw.close()  # mid-run, with frames still queued: they go out, as from a kernel queue
         open_bus(buses, sock).send(std(0x001))
-        later = recv_n(mon, 1)
+        later = recv_n(mon, 3)
         stats = hub.stats()
-    assert later[0].arbitration_id in (0x7F1, 0x001)
-    assert stats["drops"]["tx_discarded"] >= 1
+    assert sorted(m.arbitration_id for m in later) == [0x001, 0x7F1, 0x7F2]
+    assert stats["frames"] == 4 and stats["drops"]["tx_discarded"] == 0
+    assert [c["connected"] for c in stats["clients"]][1] is False
 
 
 def test_full_receiver_drops_without_stalling_the_wire(sock: str, buses: list[HubBus]) -> None:
@@ -373,9 +374,10 @@ def test_babbling_node_delays_lower_priority_traffic(sock: str, buses: list[HubB
     ours = [m for m in got if m.arbitration_id == 0x100]
     first, last = ours[0].timestamp, ours[-1].timestamp
     babble_between = [m for m in got if m.arbitration_id == 0x001 and first < m.timestamp < last]
-    assert len(babble_between) >= 5
-    assert last - first == pytest.approx(19 * 111e-6 + len(babble_between) * 111e-6, abs=1e-6) \
-        or last - first > 19 * 111e-6 + len(babble_between) * 111e-6
+    # the babbler (55 % load, top priority) wins every slot it is due for: our 20 frames,
+    # queued together, now need about twice their own wire time
+    assert len(babble_between) >= 10
+    assert last - first >= (19 + len(babble_between)) * 111e-6 - 1e-6
     assert stats["faults"]["babble_frames"] >= len(babble_between)
 
 

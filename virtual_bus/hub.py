@@ -180,6 +180,9 @@ class Hub:
         self.bus_off = False
         self._babbler = _Client(0, self._wake_r)  # pseudo-client: the babbling node's FIFO
         self._babbler.name, self._babbler.connected = "babbler", False
+        # whoever may have frames to send: the babbler, connected clients, and clients that
+        # closed their end with frames still queued (sent, as a kernel txqueue would)
+        self._senders: list[_Client] = [self._babbler]
         self._babble_due = (self._t0 + self.faults.babble_start_s
                             if self._inj and self._inj.babble_raw else math.inf)
         self._busoff_at = (self._t0 + self.faults.bus_off_at_s
@@ -324,9 +327,7 @@ class Hub:
         return 0.0 if remaining <= self.spin_s else remaining - self.spin_s
 
     def _has_pending(self) -> bool:
-        if self._babbler.fifo:
-            return True
-        for c in self._clients:
+        for c in self._senders:
             if c.fifo:
                 return True
         return False
@@ -345,21 +346,29 @@ class Hub:
         client = _Client(self._next_cid, sock)
         self._next_cid += 1
         self._clients.append(client)
+        self._senders.append(client)
         self._all.append(client)
         self._by_fd[sock.fileno()] = client
         self._rlist_dirty = True
 
-    def _remove(self, c: _Client) -> None:
+    def _remove(self, c: _Client, *, drain: bool = False) -> None:
+        """Forget a client; with drain, frames it already queued still go out."""
         if not c.connected:
             return
         c.connected = False
-        c.discarded += len(c.fifo)
-        self.drops["tx_discarded"] += len(c.fifo)
-        c.fifo.clear()
+        if not drain:
+            self._discard(c)
         self._by_fd.pop(c.sock.fileno(), None)
         self._clients.remove(c)
         c.sock.close()
+        if not c.fifo:
+            self._senders.remove(c)
         self._rlist_dirty = True
+
+    def _discard(self, c: _Client) -> None:
+        c.discarded += len(c.fifo)
+        self.drops["tx_discarded"] += len(c.fifo)
+        c.fifo.clear()
 
     def _read(self, c: _Client) -> None:
         sock = c.sock
@@ -372,7 +381,7 @@ class Hub:
                 self._remove(c)
                 return
             if not data:
-                self._remove(c)  # EOF: the client closed its end
+                self._remove(c, drain=True)  # EOF: the client closed its end
                 return
             size = len(data)
             if size == wire.CAN_MTU or size == wire.CANFD_MTU:
@@ -434,52 +443,56 @@ class Hub:
                 self._enter_bus_off()
             if self.bus_off:
                 return
-            if self._babble_due <= horizon:
-                self._babble(horizon)
             if not self._start_next(horizon):
                 return
 
-    def _babble(self, horizon: float) -> None:
+    def _babble(self) -> None:
+        """Queue the babbler's next frame at its due time (its dues march on at its rate)."""
         inj = self._inj
         assert inj is not None and inj.babble_raw is not None
         if inj.babble_end is not None and self._babble_due - self._t0 >= inj.babble_end:
             self._babble_due = math.inf
             return
-        if not self._babbler.fifo:  # a one-deep TX queue: a due frame is skipped while one waits
-            babble_id = self.faults.babble_id or 0
-            ext = babble_id > wire.CAN_SFF_MASK
-            bits, dur = self._frame_time(False, ext, 8, False)
-            self._babbler.fifo.append(_Pending(
-                inj.babble_raw, arbitration_key(babble_id, ext, False),
-                self._babble_due, bits, dur, None, babble_id, ext))
-            inj.counts["babble_frames"] += 1
-        period = 1.0 / self.faults.babble_rate_hz
-        while self._babble_due <= horizon:
-            self._babble_due += period
+        babble_id = self.faults.babble_id or 0
+        ext = babble_id > wire.CAN_SFF_MASK
+        bits, dur = self._frame_time(False, ext, 8, False)
+        self._babbler.fifo.append(_Pending(
+            inj.babble_raw, arbitration_key(babble_id, ext, False),
+            self._babble_due, bits, dur, None, babble_id, ext))
+        inj.counts["babble_frames"] += 1
+        self._babble_due += 1.0 / self.faults.babble_rate_hz
 
     def _start_next(self, horizon: float) -> bool:
         earliest = math.inf
-        for c in self._clients:
+        for c in self._senders:
             if c.fifo and c.fifo[0].arrival < earliest:
                 earliest = c.fifo[0].arrival
-        if self._babbler.fifo and self._babbler.fifo[0].arrival < earliest:
-            earliest = self._babbler.fifo[0].arrival
+        babbler_idle = not self._babbler.fifo
+        if babbler_idle and self._babble_due < earliest:
+            earliest = self._babble_due
         if earliest == math.inf:
             return False
         start = max(self._free_at, earliest)
         if start > horizon:
             return False
+        if babbler_idle and self._babble_due <= start:
+            self._babble()  # in model time, so a late hub wake-up does not starve it
+            if not self._babbler.fifo:
+                return True  # its run just ended: look again without it
         winner: _Client | None = None
         best = None
-        for c in (self._babbler, *self._clients):
+        for c in self._senders:
             if c.fifo:
                 head = c.fifo[0]
                 if head.arrival <= start and (best is None or head.key < best.key):
                     winner, best = c, head
         assert winner is not None and best is not None
         winner.fifo.popleft()
-        if winner is not self._babbler and len(winner.fifo) == self.tx_fifo_len - 1:
-            self._rlist_dirty = True
+        if winner is not self._babbler:
+            if not winner.connected and not winner.fifo:
+                self._senders.remove(winner)  # a closed client's last queued frame
+            elif len(winner.fifo) == self.tx_fifo_len - 1:
+                self._rlist_dirty = True
         dur = best.dur
         if self._inj is not None:
             start += self._inj.delay()
@@ -509,10 +522,10 @@ class Hub:
             self.bits += round(dur * self.bitrate)
             self.retransmissions += 1
             p.arrival = end
-            if p.src is None:
-                self._babbler.fifo.appendleft(p)
-            elif p.src.connected:
-                p.src.fifo.appendleft(p)
+            sender = self._babbler if p.src is None else p.src
+            if not (sender is self._babbler or sender.connected or sender.fifo):
+                self._senders.append(sender)  # closed since; its controller still retransmits
+            sender.fifo.appendleft(p)
             self._deliver(BUS_ERROR_FRAME, end, None, 0, False, error=True)
             return
         self.frames += 1
@@ -536,9 +549,10 @@ class Hub:
         at = self._busoff_at
         if self._inflight is not None:
             self._inflight = None  # the frame in flight is lost with the controller
-        for c in (self._babbler, *self._clients):
+        for c in self._senders:
             self.drops["busoff"] += len(c.fifo)
             c.fifo.clear()
+        self._senders = [c for c in self._senders if c.connected or c is self._babbler]
         self._babble_due = math.inf
         self._rlist_dirty = True
         self.error_frames += 1
