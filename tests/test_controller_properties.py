@@ -53,15 +53,34 @@ def test_every_controller_gives_finite_torque(sequence: list[tuple[Measurement, 
 @settings(max_examples=100, deadline=None)
 @given(samples(), st.integers(min_value=0, max_value=2), st.floats(min_value=-1e-7, max_value=1e-7))
 def test_sat_laws_are_continuous(sample: tuple[Measurement, Reference], joint: int, nudge: float) -> None:
-    """A tiny change of q_d moves the torque of a sat law a tiny amount (sgn laws may jump)."""
+    """A tiny change of q_d moves the torque of a sat law a tiny amount (sgn laws may jump).
+
+    ISMC's gain itself jumps where |e_i| crosses δ_i (term A has sgn(|e| − δ): 0, e^δ, 2e^δ),
+    so for ismc the check excludes nudges that cross that band edge.
+    """
     meas, ref = sample
     moved = Reference(ref.q + np.eye(3)[joint] * nudge, ref.dq, ref.ddq)
     for name in ("ismc", "blsmc"):
         ctl = CTL[name]
+        if name == "ismc":
+            band = [np.sign(np.abs(meas.q - r.q) - ctl.params.delta) for r in (ref, moved)]
+            if not np.array_equal(band[0], band[1]) or np.any(band[0] == 0):
+                continue
         a, _ = ctl.step(ctl.initial_state(), meas, ref, DT)
         b, _ = ctl.step(ctl.initial_state(), meas, moved, DT)
         # Lipschitz: |dτ| <= (|M̂|·λ² + |Ĉ|·λ + K·λ/φ + boost slope) |dq_d|, far below 1e-3 here.
-        assert np.abs(a - b).max() < 1e-3
+        assert np.abs(a - b).max() < 1e-3, name
+
+
+def test_ismc_gain_jumps_at_the_error_band_edge() -> None:
+    """The paper's term A is discontinuous at |e| = δ: K jumps by 2·e^δ across it."""
+    ctl = CTL["ismc"]
+    meas = Measurement(np.zeros(3), np.zeros(3))
+    inside = Reference(np.full(3, 0.01 - 1e-9), np.zeros(3), np.zeros(3))
+    outside = Reference(np.full(3, 0.01 + 1e-9), np.zeros(3), np.zeros(3))
+    _, a = ctl.step(ctl.initial_state(), meas, inside, DT)
+    _, b = ctl.step(ctl.initial_state(), meas, outside, DT)
+    np.testing.assert_allclose(b.k - a.k, 2.0 * np.exp(0.01), rtol=1e-6)
 
 
 def test_sgn_law_does_jump() -> None:
