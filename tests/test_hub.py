@@ -159,7 +159,7 @@ def test_fd_frames_use_two_bit_rates(sock: str, buses: list[HubBus]) -> None:
 
 # --- robustness ------------------------------------------------------------------------------
 def test_disconnecting_client_is_removed_cleanly(sock: str, buses: list[HubBus]) -> None:
-    with Hub(sock, timing="virtual") as hub:
+    with Hub(sock, timing="virtual"):
         a, b = open_bus(buses, sock, name="stays"), open_bus(buses, sock)
         leaver = HubBus(sock, name="leaves")
         leaver.send(std(0x42))
@@ -190,7 +190,7 @@ def test_raw_client_vanishing_with_queued_frames(sock: str, buses: list[HubBus])
 
 
 def test_full_receiver_drops_without_stalling_the_wire(sock: str, buses: list[HubBus]) -> None:
-    with Hub(sock, timing="virtual", rx_buffer_bytes=32_768) as hub:
+    with Hub(sock, timing="virtual", rx_buffer_bytes=32_768):
         tx = open_bus(buses, sock, receive_own_messages=True)
         reader = open_bus(buses, sock)
         lazy = open_bus(buses, sock, name="lazy")  # never reads
@@ -340,7 +340,7 @@ def test_corrupt_flips_one_payload_bit_for_receivers(sock: str, buses: list[HubB
 
 
 def test_bus_off_sends_busoff_error_frame_then_silence(sock: str, buses: list[HubBus]) -> None:
-    with Hub(sock, timing="virtual", faults=FaultConfig(bus_off_at_s=0.001)) as hub:
+    with Hub(sock, timing="virtual", faults=FaultConfig(bus_off_at_s=0.001)):
         tx, rx = open_bus(buses, sock), open_bus(buses, sock)
         for _ in range(20):
             tx.send(std(0x100))

@@ -649,7 +649,8 @@ class Hub:
         now = self._now() if self._realtime else self._free_at
         elapsed = now - self._t0
         lo = now - self.window_s
-        busy_window = sum(min(e, now) - max(s, lo) for s, e in self._busy_log if e > lo and s < now)
+        log = tuple(self._busy_log)  # one C-level copy: safe against the hub thread appending
+        busy_window = sum(min(e, now) - max(s, lo) for s, e in log if e > lo and s < now)
         faults = dict(self._inj.counts) if self._inj else {}
         return {
             "socket": self.socket_path, "timing": self.timing, "bitrate": self.bitrate,
