@@ -52,7 +52,26 @@ class BusCounters:
     error_frames: int = 0
     missing: int = 0  # expected cyclic feedback frames that did not arrive by the deadline
     emcy: int = 0
+    bus_off: bool = False  # set from a CAN_ERR_BUSOFF error frame; python-can's `state` never changes on SocketCAN
+    controller_problems: int = 0  # CAN_ERR_CRTL frames (error passive, overflow)
     extra: dict[str, int] = field(default_factory=dict)
+
+    def count_error_frame(self, msg: can.Message) -> None:
+        """Account for one error frame (linux/can/error.h classes in the id)."""
+        self.error_frames += 1
+        error_class = msg.arbitration_id
+        if error_class & CAN_ERR_BUSOFF:
+            self.bus_off = True
+        if error_class & CAN_ERR_RESTARTED:
+            self.bus_off = False
+        if error_class & CAN_ERR_CRTL:
+            self.controller_problems += 1
+
+
+# linux/can/error.h error classes (in the can_id of an error frame)
+CAN_ERR_CRTL = 0x004
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_RESTARTED = 0x100
 
 
 class CyclicBus(Protocol):

@@ -551,6 +551,13 @@ class Cia402DeviceGroup:
             if math.isfinite(velocity):
                 drive.velocity_counts = _wrap_int32(drive.scaling.rad_to_counts(float(velocity)))
 
+    def enabled(self) -> np.ndarray:
+        """Per joint: is the drive in OPERATION ENABLED (torque on, holding brake released)?"""
+        return np.array([d.state == State402.OPERATION_ENABLED for d in self._drives])
+
+    def node_ids(self) -> tuple[int, ...]:
+        return tuple(d.joint.node_id for d in self._drives)
+
     def inject_fault(self, joint: str | int, emcy_code: int) -> None:
         """Make a drive fault as if it detected `emcy_code` (EMCY sent, FAULT, zero torque)."""
         self._drive(joint).fault(emcy_code)

@@ -220,6 +220,14 @@ class MitDeviceGroup:
             return
         self.counters.frames_tx += 1
 
+    def enabled(self) -> np.ndarray:
+        """Per joint: in motor mode and not faulted (torque on, brake released)?"""
+        with self._lock:
+            return np.array([bool(s.motor_mode and not s.fault) for s in self._state])
+
+    def node_ids(self) -> tuple[int, ...]:
+        return tuple(m.motor_id for m in self.motors)
+
     def torques(self) -> np.ndarray:
         """Joint-side torques (N·m) the motors apply now, in joint order."""
         with self._lock:

@@ -181,7 +181,7 @@ class Cia402Bus:
         if self._sink is not None:
             self._sink(msg, False)
         if msg.is_error_frame:
-            self.counters.error_frames += 1
+            self.counters.count_error_frame(msg)
             return
         route = None if msg.is_remote_frame or msg.is_extended_id else self._routes.get(msg.arbitration_id)
         if route is None:

@@ -150,7 +150,7 @@ class MitBus:
         if self._sink is not None:
             self._sink(msg, False)
         if msg.is_error_frame:
-            c.error_frames += 1
+            c.count_error_frame(msg)
             return
         if msg.is_remote_frame or msg.is_extended_id or msg.arbitration_id not in self._master_ids:
             c.unknown += 1
