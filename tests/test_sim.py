@@ -1,0 +1,164 @@
+"""hil sim: the offline simulator and its command line (real scenarios, plant and controllers)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from controller.base import Measurement
+from controller.metrics import METRIC_KEYS
+from controller.model import RobotModel
+from controller.registry import CONTROLLERS, make_controller
+from hil.cli import main
+from hil.plant_main import build_plant, scenario_reference
+from hil.scenario import load_scenario
+from hil.sim import SimError, SimOptions, parse_sets, parse_value, run_sim
+
+SHORT = SimOptions(duration_s=0.3)
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_scenario("paper2dof")
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_every_controller_runs_and_reports_its_params(paper, name):
+    r = run_sim(paper, name, {}, SHORT)
+    assert r.failure is None
+    assert r.t.size == 300 and r.tau.shape == (300, 2) and r.e.shape == (300, 2)
+    assert np.all(np.isfinite(r.tau)) and np.all(np.isfinite(r.q))
+    assert set(r.metrics) == set(METRIC_KEYS)
+    assert r.params  # every parameter in use, defaults resolved
+    assert all(v is None or isinstance(v, (float, str, list)) for v in r.params.values())
+    # the tracking error of the record is the plant's, not made up: e = q - q_d at each tick
+    np.testing.assert_allclose(r.e, r.q - r.q_d, atol=1e-12)
+
+
+def test_sim_is_the_same_plant_and_controller_as_a_hand_written_zoh_loop(paper):
+    """run_sim adds nothing of its own: ArmPlant + registry controller + ZOH at dt."""
+    r = run_sim(paper, "ismc", {}, SimOptions(duration_s=0.05))
+    plant = build_plant(paper)
+    ctrl = make_controller("ismc", RobotModel.from_urdf(paper.model_urdf, mass_scale=paper.model_mass_scale), paper.dt)
+    ref, state = scenario_reference(paper), ctrl.initial_state()
+    for k in range(50):
+        tau, state = ctrl.step(state, Measurement(plant.q, plant.dq), ref.at(k * paper.dt), paper.dt)
+        np.testing.assert_array_equal(r.tau[k], tau)
+        plant.advance_to((k + 1) * paper.dt, tau)
+    assert r.options["substep_s"] <= 1e-4
+
+
+def test_same_inputs_give_identical_metrics(paper):
+    a = run_sim(paper, "ismc", {"K0": 4.0}, SimOptions(duration_s=2.2))
+    b = run_sim(paper, "ismc", {"K0": 4.0}, SimOptions(duration_s=2.2))
+    assert json.dumps(a.metrics) == json.dumps(b.metrics)
+    np.testing.assert_array_equal(a.tau, b.tau)
+
+
+def test_one_period_delay_applies_zero_first_then_the_previous_torque(paper):
+    plain = run_sim(paper, "ctpd", {}, SimOptions(duration_s=0.01))
+    late = run_sim(paper, "ctpd", {}, SimOptions(duration_s=0.01, delay_periods=1))
+    np.testing.assert_array_equal(plain.tau[0], late.tau[0])  # same first measurement
+    plant = build_plant(paper)
+    plant.advance_to(paper.dt, np.zeros(2))  # what the delayed run applied over the first tick
+    np.testing.assert_array_equal(late.q[1], plant.q)
+    plant.advance_to(2 * paper.dt, late.tau[0])  # then the torque computed one tick earlier
+    np.testing.assert_array_equal(late.q[2], plant.q)
+    assert np.max(np.abs(plain.q[1] - late.q[1])) > 1e-5
+
+
+def test_quantization_is_what_the_controller_sees(paper):
+    quantum = 0.01
+    r = run_sim(paper, "ismc", {}, SimOptions(duration_s=0.05, q_quantum=quantum))
+    seen = r.e + r.q_d  # the position the controller used
+    np.testing.assert_allclose(seen / quantum, np.round(seen / quantum), atol=1e-9)
+    assert not np.allclose(seen, r.q)
+
+
+def test_torque_limit_clips_the_command(paper):
+    r = run_sim(paper, "smc", {}, SimOptions(duration_s=0.05, torque_limit=3.0))
+    assert np.max(np.abs(r.tau)) == pytest.approx(3.0)
+
+
+def test_scenario_controller_params_apply_to_its_own_controller_only(tmp_path):
+    shipped = load_scenario("paper2dof")
+    text = open(shipped.path).read().replace('"../urdf/paper2dof.urdf"', json.dumps(shipped.plant_urdf))
+    path = tmp_path / "p.toml"
+    text = text.split("[controller]")[0] + '\n[controller]\nname = "ismc"\nparams = { K0 = 3.0 }\n'
+    path.write_text(text)
+    s = load_scenario(str(path))
+    assert run_sim(s, None, {}, SimOptions(duration_s=0.01)).params["K0"] == [3.0, 3.0]
+    assert run_sim(s, "ismc", {"K0": 4.0}, SimOptions(duration_s=0.01)).params["K0"] == [4.0, 4.0]  # --set wins
+    assert run_sim(s, "ismc_sgn", {}, SimOptions(duration_s=0.01)).params["K0"] == [5.0, 5.0]  # registry default
+
+
+# --- --set parsing ---------------------------------------------------------------------------
+
+
+def test_parse_values():
+    assert parse_value("5") == 5.0
+    assert parse_value(" 5, 6 ,7.5") == [5.0, 6.0, 7.5]
+    assert parse_value("window") == "window"
+    assert parse_sets(["lambda=5", "K0=5,5,3", "integral_mode=window"]) == {
+        "lambda": 5.0, "K0": [5.0, 5.0, 3.0], "integral_mode": "window"}
+
+
+@pytest.mark.parametrize("items, needle", [
+    (["K0"], "expected key=value"), (["=5"], "expected key=value"), (["K0="], "expected key=value"),
+    (["K0=1", "K0=2"], "given twice"), (["K0=1,abc"], "mixes numbers"),
+])
+def test_parse_set_errors(items, needle):
+    with pytest.raises(SimError, match=needle):
+        parse_sets(items)
+
+
+# --- command line ----------------------------------------------------------------------------
+
+
+def test_cli_sim_writes_metrics_and_params(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    code = main(["sim", "paper2dof", "--controller", "ismc", "--duration", "2.1", "--set", "K0=4",
+                 "--set", "lambda=5,6", "--set", "delta=0.003", "--json", str(out), "--plots", str(tmp_path / "p")])
+    assert code == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["metrics"]) == set(METRIC_KEYS)
+    assert all(len(doc["metrics"][k]) == 2 for k in METRIC_KEYS if k != "settle_time")
+    p = doc["params"]
+    assert p["K0"] == [4.0, 4.0] and p["lambda"] == [5.0, 6.0] and p["delta"] == [0.003, 0.003]
+    assert p["psi"] == pytest.approx([0.015, 0.018])  # ψ = λδ, resolved and reported
+    assert len(p["phi"]) == 2 and {"K_max", "I_min", "I_max", "integral_mode"} <= set(p)
+    for name in ("errors.png", "torque_zoom.png", "gain.png"):
+        assert (tmp_path / "p" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "rms_err_ss" in capsys.readouterr().out
+
+
+def test_cli_fixed_gain_key(tmp_path):
+    out = tmp_path / "r.json"
+    assert main(["sim", "arm3dof", "--controller", "smc", "--duration", "0.05", "--set", "K=20,30,10",
+                 "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["params"]["K"] == [20.0, 30.0, 10.0]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--controller", "ismc", "--set", "bogus=1"], "does not take parameter 'bogus'"),
+    (["--controller", "ismc", "--set", "K0=abc"], "K0 must be a number"),
+    (["--controller", "ismc", "--set", "K0=1,2,3"], "K0 has 3 values"),
+    (["--controller", "ismc", "--set", "lambda=-1"], "lambda must be > 0"),
+    (["--controller", "ismc", "--set", "K0=60"], "K_max must be > K0"),
+    (["--controller", "smc", "--set", "K0=5"], "does not take parameter 'K0'"),
+    (["--controller", "nope"], "unknown controller 'nope'"),
+    (["--controller", "ismc", "--set", "K0"], "expected key=value"),
+    (["--duration", "-1"], "duration must be finite and > 0"),
+    (["--quantize", "1,2"], "expected three numbers"),
+])
+def test_cli_errors_are_one_line_and_non_zero(capsys, argv, needle):
+    code = main(["sim", "paper2dof", *argv])
+    err = capsys.readouterr().err.strip()
+    assert code != 0
+    assert needle in err and len(err.splitlines()) == 1 and err.startswith("hil sim: error:")
+
+
+def test_cli_unknown_scenario(capsys):
+    assert main(["sim", "no_such_scenario"]) != 0
+    assert "no such file or shipped scenario" in capsys.readouterr().err
