@@ -1,0 +1,135 @@
+"""``ismc_plus``: the paper's adaptive gain, with a boundary layer that the sampled loop can
+afford and integral action against an unknown payload. A project variant, not the paper's law.
+
+Why (evidence in docs/controllers.md): at 1 kHz the sampled-data rule (ISMC.md safeguard 5)
+forces the paper's layer φ to 3.4 rad/s on paper2dof and 20 rad/s on arm3dof, because one
+scalar φ must cover the smallest eigenvalue of M̂ for every joint. Inside so wide a layer the
+law is a weak proportional loop on S, and an unknown 1 kg payload leaves a steady error of
+0.1-0.4 rad while the integral I runs K up to K_max. Two changes, everything else as ISMC:
+
+1. The linear part of the layer goes through M̂ (per-joint bandwidth ω_s in 1/s instead of
+   K/φ in N·m·s/rad), and K is where it saturates:
+
+       τ_lin = M̂ (ω_s ∘ S),   τ_sw = clip(τ_lin, −K, K)
+
+   Inside the layer the nominal loop is Ṡ = −ω_s S for every joint at once, and the sampled
+   loop is stable while dt·ω_s·λ_max(M⁻¹M̂) < 2 (< 1 with a one-period delay); the default
+   ω_s = 0.4/dt leaves a factor 2.5 for model error with a one-period delay (the scenarios'
+   mismatch gives λ_max(M⁻¹M̂) ≤ 1.2). Outside the layer it is the paper's ±K. (With
+   sat(S/φ), φ_i = K_i/(M̂_ii ω_s) would be the diagonal version of the same idea.)
+2. A conditional integrator (Seshagiri & Khalil, Automatica 41(1), 2005): z integrates the
+   layer's linear torque at rate ω_i while that joint is not saturated, clipped to ±z_max:
+
+       z ← clip(z + ω_i ∘ τ_lin · dt, −z_max, z_max)   (joints with |τ_lin| < K only)
+       τ = M̂ q̈_r + Ĉ q̇_r + ĝ − τ_sw − z
+
+   Inside the layer this is a PI loop on S (s² + ω_s s + ω_s ω_i: well damped for
+   ω_i ≤ ω_s/4; defaults 50 and 400), so a constant unknown torque (the payload's gravity)
+   leaves no steady error, |S| falls below ψ and the paper's integral I winds K back down to its floor K0 + exp(I_min)
+   instead of running it to K_max.
+
+K is the paper's eq. 15 with the same clamps (controller.ismc.adaptive_gain).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller.base import ControlState, Measurement, Reference
+from controller.errors import ParameterError
+from controller.ismc import adaptive_gain
+from controller.model import RobotModel
+from controller.params import VectorLike, broadcast, check_dt, positive_scalar, vector
+from controller.sliding import sliding_terms
+
+ISMC_PLUS_KEYS = {
+    "lam": "lambda", "K0": "K0", "delta": "delta", "psi": "psi", "K_max": "K_max", "I_min": "I_min",
+    "I_max": "I_max", "omega_s": "omega_s", "omega_i": "omega_i", "z_max": "z_max",
+}
+
+#: Default layer bandwidth as a share of the sampling rate: dt·ω_s = 0.4 (400 1/s at 1 kHz).
+DEFAULT_OMEGA_S_DT = 0.4
+
+
+@dataclass(frozen=True, eq=False)
+class ISMCPlusParams:
+    """ISMC's gain parameters plus ω_s [1/s] (None: 0.4/dt), ω_i [1/s] (0: no integral), z_max [N·m]."""
+
+    lam: VectorLike = 5.0
+    K0: VectorLike = 5.0
+    delta: VectorLike = 0.01
+    psi: VectorLike | None = None
+    K_max: VectorLike = 50.0
+    I_min: VectorLike = -2.0
+    I_max: VectorLike | None = None
+    omega_s: VectorLike | None = None
+    omega_i: VectorLike = 50.0
+    z_max: VectorLike = 20.0
+
+    def __post_init__(self) -> None:
+        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen init)
+        put("lam", vector("lambda", self.lam, gt=0.0))
+        put("K0", vector("K0", self.K0, gt=0.0))
+        put("delta", vector("delta", self.delta, gt=0.0))
+        put("K_max", vector("K_max", self.K_max, gt=0.0))
+        if not np.all(self.K_max > self.K0):
+            raise ParameterError(f"K_max must be > K0, got K_max={self.K_max.tolist()}, K0={self.K0.tolist()}")
+        put("psi", self.lam * self.delta if self.psi is None else vector("psi", self.psi, gt=0.0))
+        put("I_min", vector("I_min", self.I_min))
+        put("I_max", np.log(self.K_max) if self.I_max is None else vector("I_max", self.I_max))
+        if not np.all(self.I_max > self.I_min):
+            raise ParameterError(f"I_max must be > I_min, got I_max={self.I_max.tolist()}, I_min={self.I_min.tolist()}")
+        put("omega_s", None if self.omega_s is None else vector("omega_s", self.omega_s, gt=0.0))
+        put("omega_i", vector("omega_i", self.omega_i, ge=0.0))
+        put("z_max", vector("z_max", self.z_max, ge=0.0))
+
+
+@dataclass(frozen=True, eq=False)
+class ISMCPlusState(ControlState):
+    """ControlState (integral = the paper's I) plus z, the integrator's torque [N·m]."""
+
+    z: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+class ISMCPlus:
+    """``ismc_plus``."""
+
+    PARAM_KEYS = ISMC_PLUS_KEYS
+
+    def __init__(self, model: RobotModel, params: ISMCPlusParams, dt: float, *, name: str = "ismc_plus") -> None:
+        """``dt`` is the design period: it sets the default ω_s and bounds any ω_s given."""
+        dt = positive_scalar("dt", dt)
+        params = broadcast(params, model.n_joints, ISMC_PLUS_KEYS)
+        if params.omega_s is None:
+            omega_s = np.full(model.n_joints, DEFAULT_OMEGA_S_DT / dt)
+            omega_s.setflags(write=False)
+            params = dataclasses.replace(params, omega_s=omega_s)
+        if not np.all(params.omega_s * dt < 1.0):
+            raise ParameterError(
+                f"omega_s must be < 1/dt = {1.0 / dt:g} 1/s (sampled loop with a one-period delay), "
+                f"got {params.omega_s.tolist()}"
+            )
+        self.name = name
+        self.model = model
+        self.params = params
+        self.dt = dt
+        self.n_joints = model.n_joints
+
+    def initial_state(self) -> ISMCPlusState:
+        n = self.n_joints
+        return ISMCPlusState(e=np.zeros(n), s=np.zeros(n), k=np.full(n, np.nan), integral=np.zeros(n), z=np.zeros(n))
+
+    def step(self, state: ISMCPlusState, measurement: Measurement, reference: Reference,
+             dt: float) -> tuple[np.ndarray, ISMCPlusState]:
+        check_dt(dt)
+        p = self.params
+        terms = sliding_terms(self.model, measurement, reference, p.lam)
+        integral = np.clip(state.integral + (np.abs(terms.s) - p.psi) * dt, p.I_min, p.I_max)
+        gain = adaptive_gain(np.abs(terms.e), integral, p.delta, p.K0, p.K_max)
+        tau_lin = terms.M @ (p.omega_s * terms.s)
+        linear = np.abs(tau_lin) < gain
+        z = np.clip(state.z + np.where(linear, p.omega_i * tau_lin * dt, 0.0), -p.z_max, p.z_max)
+        tau = terms.tau_eq - np.clip(tau_lin, -gain, gain) - z
+        return tau, ISMCPlusState(e=terms.e, s=terms.s, k=gain, integral=integral, z=z)
