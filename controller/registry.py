@@ -15,6 +15,7 @@ from controller.base import Controller
 from controller.ctpd import CTPD_KEYS, ComputedTorquePD, CTPDParams
 from controller.errors import ParameterError
 from controller.ismc import ISMC, ISMC_KEYS, ISMCParams
+from controller.ismc_plus import ISMC_PLUS_KEYS, ISMCPlus, ISMCPlusParams  # project variant (docs/controllers.md)
 from controller.model import RobotModel
 from controller.params import Switching, to_json
 from controller.plestan import PLESTAN_KEYS, PlestanParams, PlestanSMC
@@ -52,6 +53,9 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "sta": ControllerSpec(SuperTwistingSMC, STAParams, STA_KEYS, {}, "super-twisting SMC on S, through M_hat"),
     "plestan": ControllerSpec(PlestanSMC, PlestanParams, PLESTAN_KEYS, {},
                               "adaptive-gain SMC of Plestan et al. 2010 (sgn by default)"),
+    # project variant, not the paper's law (docs/controllers.md):
+    "ismc_plus": ControllerSpec(ISMCPlus, ISMCPlusParams, ISMC_PLUS_KEYS, {},
+                                "ISMC gain, layer through M_hat at omega_s, conditional integral against payloads"),
 }
 
 
