@@ -55,7 +55,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     result = run_demo(cfg, DemoOptions(clock=args.clock, duration_s=args.duration, out_dir=args.out, json_path=args.json,
                                        bus_overrides=tuple(args.bus), faults=tuple(args.fault),
-                                       zenoh_listen=args.zenoh_listen), console=console)
+                                       zenoh_listen=args.zenoh_listen, priority=args.priority, cpu=args.cpu),
+                      console=console)
     print_summary(result, Console())
     return int(result.get("exit_code", 0))
 
@@ -71,14 +72,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     opts = RunOptions(clock=args.clock, duration_s=args.duration, out_dir=args.out, summary_json=args.summary_json,
                       zenoh_listen=(args.zenoh_listen,) if args.zenoh_listen else None,
-                      progress=progress if args.progress else None, realtime_priority=args.priority, cpu=args.cpu)
+                      progress=progress if args.progress else None, realtime_priority=args.priority, cpu=args.cpu,
+                      faults=tuple(args.fault))
     return run_service(cfg, opts)
 
 
 def cmd_plant(args: argparse.Namespace) -> int:
     from hil.plant_main import print_ready, run_plant
 
-    return run_plant(_config(args), clock=args.clock, ready=print_ready, stats_json=args.stats_json)
+    return run_plant(_config(args), clock=args.clock, ready=print_ready, stats_json=args.stats_json,
+                     faults=tuple(args.fault))
 
 
 def cmd_bus(args: argparse.Namespace) -> int:
@@ -97,8 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default: runs/<time>-<robot>)")
     p.add_argument("--json", help="write the summary as one JSON object here")
     p.add_argument("--fault", action="append", default=[], metavar="KIND[:ARGS]",
-                   help="inject a bus fault, e.g. drop:0.01 (repeatable)")
+                   help="inject a fault (repeatable): bus drop:P burst:P,N delay:P,S corrupt:P errors:P "
+                        "babble:ID,HZ busoff:T; drive drive_fault:JOINT,T[,CODE] heartbeat_loss:JOINT,T; "
+                        "controller nan:T joint_limit:JOINT,MAX saturate:JOINT,TAU; processes sigstop:T,S "
+                        "kill:T plant_crash:T")
     p.add_argument("--zenoh-listen", help="telemetry endpoint (default: the config's, or a free loopback port if busy)")
+    p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority for the controller's loop (0 = off)")
+    p.add_argument("--cpu", type=int, default=None, help="pin the controller's loop to this CPU")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="the controller alone, against drives on the configured buses")
@@ -110,18 +118,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", action="store_true", help="print PROGRESS lines (used by hil demo)")
     p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority for the loop (0 = off)")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND[:ARGS]",
+                   help="controller fault: nan:T, joint_limit:JOINT,MAX, saturate:JOINT,TAU (repeatable)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("plant", help="the emulated arm and its drives alone")
     _add_common(p)
     p.add_argument("--stats-json", help="write emulator statistics here at exit")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND[:ARGS]",
+                   help="drive fault: drive_fault:JOINT,T[,CODE] or heartbeat_loss:JOINT,T (repeatable)")
     p.set_defaults(func=cmd_plant)
 
     p = sub.add_parser("bus", help="the userspace CAN hub alone (arguments as python -m virtual_bus.hub)")
     p.add_argument("hub_args", nargs=argparse.REMAINDER)
     p.set_defaults(func=cmd_bus)
     for register in _extensions():
-        register(sub)
+        try:
+            register(sub)
+        except ImportError as err:
+            print(f"hil: warning: a subcommand is unavailable: {err}", file=sys.stderr)
     return parser
 
 
@@ -134,8 +149,8 @@ def _extensions() -> list:
         try:
             found.append(importlib.import_module(module).register)
         except ModuleNotFoundError as err:
-            if err.name != module:
-                raise
+            if err.name != module:  # a broken subcommand must not take `hil demo` down with it
+                print(f"hil: warning: {module} unavailable: {err}", file=sys.stderr)
     return found
 
 

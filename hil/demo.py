@@ -6,12 +6,17 @@ summary's numbers come from the recording read back, so a demo also proves the r
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 import socket
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
+
+import numpy as np
 
 from hil.config import HilConfig
 from hil.errors import HilError
@@ -31,6 +36,9 @@ class DemoOptions:
     bus_overrides: tuple[str, ...] = ()  # "can0=socketcan:vcan0"
     faults: tuple[str, ...] = ()
     zenoh_listen: str | None = None
+    priority: int = 0  # SCHED_FIFO priority for the controller (`hil run --priority`), 0 = off
+    cpu: int | None = None  # pin the controller to this CPU (`hil run --cpu`)
+    on_cycle: Callable[[int], None] | None = None  # called with the cycle count at each PROGRESS line
 
 
 def port_free(host: str, port: int) -> bool:
@@ -88,7 +96,10 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
     for text in opts.bus_overrides:
         name, interface, channel = parse_bus_override(text)
         overrides[name or cfg.buses[0].name] = (interface, channel)
-    bus_faults = [f for f in opts.faults]
+    from hil.faults import plan_faults
+
+    plan = plan_faults(opts.faults, cfg.joint_names)
+    bus_faults = list(plan.hub)
     try:
         for b in cfg.buses:
             interface, channel = overrides.get(b.name, (b.interface, b.channel))
@@ -106,8 +117,9 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
                 hub.wait_line("READY", HUB_READY_TIMEOUT_S)
                 overrides[b.name] = ("hilbus", path)
         bus_args = [a for name, (i, c) in overrides.items() for a in ("--bus", f"{name}={i}:{c}")]
+        plant_faults = [a for f in plan.plant for a in ("--fault", f)]
         plant = Child.python("plant", "hil.cli", ["plant", "--config", cfg.path, "--clock", opts.clock,
-                                                  "--stats-json", str(out / "plant.json"), *bus_args],
+                                                  "--stats-json", str(out / "plant.json"), *bus_args, *plant_faults],
                              log_path=str(logs / "plant.log"))
         children.append(plant)
         plant.wait_line("READY", PLANT_READY_TIMEOUT_S)
@@ -116,6 +128,12 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
                     "--out", str(out), "--summary-json", str(out / "controller.json"), "--progress", *bus_args]
         if listen:
             run_args += ["--zenoh-listen", listen]
+        for f in plan.controller:
+            run_args += ["--fault", f]
+        if opts.priority > 0:
+            run_args += ["--priority", str(opts.priority)]
+        if opts.cpu is not None:
+            run_args += ["--cpu", str(opts.cpu)]
         ctrl = Child.python("controller", "hil.cli", run_args, log_path=str(logs / "controller.log"))
         children.append(ctrl)
         total = int(round(opts.duration_s * cfg.controller.rate_hz))
@@ -127,17 +145,28 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
                 if line.startswith("PROGRESS "):
                     done = int(line.split()[1])
                     bar.update(task, completed=done, status=f"cycle {done}")
+                    if opts.on_cycle is not None:
+                        opts.on_cycle(done)
+                    injector.at(done / cfg.controller.rate_hz)
 
+            injector = ProcessFaultInjector(plan.process, controller=ctrl, plant=plant, console=console)
             code = ctrl.stream_lines(on_line)
+            injector.cancel()
         plant.stop()
         for c in children:
             c.stop()
         summary_path = out / "controller.json"
         if not summary_path.exists():
-            raise DemoError(f"the controller exited with code {code} without a summary{_tail(ctrl)}")
-        summary = json.loads(summary_path.read_text())
+            if not injector.killed_controller:
+                raise DemoError(f"the controller exited with code {code} without a summary{_tail(ctrl)}")
+            summary = killed_summary(cfg, out)
+        else:
+            summary = json.loads(summary_path.read_text())
         result = demo_result(cfg, opts, out, summary)
         result["exit_code"] = code
+        result["faults"] = list(opts.faults)
+        plant_stats = out / "plant.json"
+        result["plant"] = json.loads(plant_stats.read_text()) if plant_stats.exists() else None
         if code != 0:
             result["error"] = summary.get("stop_detail") or _tail(ctrl).strip()
         if opts.json_path:
@@ -147,6 +176,63 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
         for c in children:
             c.close()
         shutil.rmtree(sockets, ignore_errors=True)
+
+
+class ProcessFaultInjector:
+    """Carries out sigstop / kill / plant_crash faults when the loop reaches their time."""
+
+    def __init__(self, faults: Any, *, controller: Child, plant: Child, console: Any) -> None:
+        self.pending = sorted(faults, key=lambda f: f.at_s)
+        self.controller = controller
+        self.plant = plant
+        self.console = console
+        self.killed_controller = False
+        self._timers: list[threading.Timer] = []
+
+    def at(self, loop_time_s: float) -> None:
+        while self.pending and self.pending[0].at_s <= loop_time_s:
+            fault = self.pending.pop(0)
+            if fault.kind == "sigstop":
+                os.kill(self.controller.proc.pid, signal.SIGSTOP)
+                timer = threading.Timer(fault.duration_s, self._resume)
+                timer.start()
+                self._timers.append(timer)
+            elif fault.kind == "kill":
+                self.killed_controller = True
+                os.kill(self.controller.proc.pid, signal.SIGKILL)
+            elif fault.kind == "plant_crash":
+                os.kill(self.plant.proc.pid, signal.SIGKILL)
+            self.console.print(f"[yellow]fault injected:[/] {fault.kind} at loop time {loop_time_s:.1f} s")
+
+    def _resume(self) -> None:
+        if self.controller.proc.poll() is None:
+            os.kill(self.controller.proc.pid, signal.SIGCONT)
+
+    def cancel(self) -> None:
+        for timer in self._timers:
+            timer.cancel()
+        self._resume()
+
+
+def killed_summary(cfg: HilConfig, out: Path) -> dict[str, Any]:
+    """What can be said of a controller killed -9: its recording, read up to the last chunk."""
+    from hil.readback import read_recording
+
+    rec = read_recording(str(out / "run.mcap"))
+    c = rec.cycles
+    late_us = c["late_ns"] / 1000.0 if c.size else np.zeros(1)
+    return {
+        "stop_reason": "KILLED", "stop_detail": "the controller was killed (SIGKILL)",
+        "loop": {"rate_hz": cfg.controller.rate_hz, "cycles": int(c.size),
+                 "late_us_p50": float(np.percentile(late_us, 50)), "late_us_p99": float(np.percentile(late_us, 99)),
+                 "late_us_max": float(late_us.max()), "missed": int(c["overrun"].sum()) if c.size else 0,
+                 "compute_us_p50": float(np.percentile(c["compute_ns"], 50) / 1000.0) if c.size else 0.0,
+                 "missing_frames": int(c["missing"].sum()) if c.size else 0},
+        "bus": {"load": float("nan"), "frames_tx": int(np.count_nonzero(rec.frames["tx"] == 1)),
+                "frames_rx": int(np.count_nonzero(rec.frames["tx"] == 0))},
+        "recording": str(out / "run.mcap"), "recording_complete": rec.complete,
+        "telemetry": None,
+    }
 
 
 class DemoError(HilError):
@@ -201,6 +287,8 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
         "recording": recording,
         "telemetry": summary.get("telemetry"),
         "stop_reason": summary.get("stop_reason"),
+        "stop_detail": summary.get("stop_detail"),
+        "recording_complete": summary.get("recording_complete", True),
     }
 
 

@@ -13,9 +13,10 @@ from controller.model import RobotModel
 from controller.trajectory import Sinusoid
 from hil.buses import close_all, device_group, group_joints, open_bus
 from hil.config import HilConfig
+from hil.errors import HilError
 from hil.scenario import Scenario
 from virtual_bus.arm import ArmPlant, ScenarioDisturbance
-from virtual_bus.emulator import EmulatedBus, Emulator
+from virtual_bus.emulator import EmulatedBus, Emulator, SilenceableBus
 
 
 def scenario_reference(s: Scenario) -> Sinusoid:
@@ -37,8 +38,18 @@ def build_plant(s: Scenario) -> ArmPlant:
     return ArmPlant(model, q0, dq0, substep_s=s.plant_substep_s, disturbance=disturbance)
 
 
-def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str | None = None) -> int:
-    """Serve the emulated drives until SIGINT/SIGTERM. `ready(text)` is called once listening."""
+def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str | None = None,
+              faults: tuple[str, ...] = ()) -> int:
+    """Serve the emulated drives until SIGINT/SIGTERM. `ready(text)` is called once listening.
+
+    faults: drive-side `--fault` specs (drive_fault:JOINT,T[,CODE], heartbeat_loss:JOINT,T).
+    """
+    from hil.faults import plan_faults, plant_fault_events
+
+    plan = plan_faults(faults, cfg.joint_names)
+    if plan.hub or plan.controller or plan.process:
+        raise HilError("hil plant --fault takes drive faults only (drive_fault, heartbeat_loss)")
+    events = plant_fault_events(plan.plant, cfg.joint_names)
     plant = build_plant(cfg.scenario)
     groups = group_joints(cfg)
     opened = []
@@ -47,9 +58,10 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
         for g in groups:
             bus = open_bus(g.bus)
             opened.append(bus)
-            emulated.append(EmulatedBus(bus=bus, group=device_group(g, bus, lockstep=clock == "lockstep"),
-                                        indices=g.indices))
-        emulator = Emulator(plant, emulated, clock=clock, period_s=1.0 / cfg.controller.rate_hz)
+            tx = SilenceableBus(bus)
+            emulated.append(EmulatedBus(bus=bus, group=device_group(g, tx, lockstep=clock == "lockstep"),
+                                        indices=g.indices, silencer=tx))
+        emulator = Emulator(plant, emulated, clock=clock, period_s=1.0 / cfg.controller.rate_hz, faults=events)
         previous = {sig: signal.signal(sig, lambda *_: emulator.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
         if ready is not None:
             ready(f"READY plant {cfg.robot} {clock} " + " ".join(g.bus.name for g in groups))
@@ -62,6 +74,9 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
         if stats_json:
             Path(stats_json).write_text(json.dumps({
                 "frames": stats.frames, "triggers": stats.triggers, "plant_time_s": stats.plant_time_s,
+                "faults_fired": [{"at_s": f.at_s, "joint": cfg.joint_names[f.index], "code": f.code}
+                                 for f in emulator.fired],
+                "braked": [bool(b) for b in emulator.braked],
                 "q": plant.q.tolist(), "dq": plant.dq.tolist(),
             }, indent=2))
         return 0

@@ -17,7 +17,8 @@ from hil.pacing import Pacer
 from hil.record import FRAME_DTYPE, FRAME_FLAG_BRS, FRAME_FLAG_ERROR, FRAME_FLAG_EXTENDED, FRAME_FLAG_FD, \
     FRAME_FLAG_REMOTE, cycle_dtype
 from hil.stats import LatencyHistogram
-from hil.supervisor import FLAG_STOPPING, StopReason, Supervisor
+from hil.softstart import blend
+from hil.supervisor import FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, StopReason, Supervisor
 
 #: Frames one cycle can carry before the collector counts the rest as overflow
 #: (3 joints CiA 402 = 1 SYNC + 3 RPDO + 3 TPDO1 + 0.3 TPDO2; a babbling node adds more).
@@ -122,6 +123,7 @@ class LoopResult:
     stop_detail: str = ""
     interrupted: bool = False
     frames_overflow: int = 0
+    torque_limited_cycles: int = 0
     elapsed_s: float = 0.0
 
 
@@ -129,7 +131,7 @@ class ControlLoop:
     def __init__(self, *, buses: Sequence[Any], joint_map: JointMap, controller: Any, reference: Callable[[float], Reference],
                  supervisor: Supervisor, pacer: Pacer, sink: Any, frames: FrameBuffer, n_joints: int,
                  collect_timeout_s: float, lockstep: bool,
-                 progress: Callable[[int, int], None] | None = None) -> None:
+                 progress: Callable[[int, int], None] | None = None, soft_start_s: float = 0.0) -> None:
         self.buses = list(buses)
         self.map = joint_map
         self.controller = controller
@@ -142,6 +144,8 @@ class ControlLoop:
         self.collect_timeout_s = collect_timeout_s
         self.lockstep = lockstep
         self.progress = progress
+        self.soft_start_s = soft_start_s
+        self.q_start: np.ndarray | None = None
         self.stop_requested = False
         # preallocated per-cycle buffers: nothing below allocates per cycle but numpy temporaries
         self.q = np.zeros(n_joints)
@@ -160,6 +164,16 @@ class ControlLoop:
             self.q[ix] = q
             self.dq[ix] = dq
             self.tau_meas[ix] = tau
+
+    def _check_drives(self) -> None:
+        """Bus-off (from error frames) and drive faults (EMCY, statusword, MIT error) stop the robot."""
+        for bus in self.buses:
+            if bus.counters.bus_off:
+                self.supervisor.bus_error(f"bus {bus.name}: bus-off (error frame CAN_ERR_BUSOFF)")
+            for status in bus.statuses():
+                if status.fault:
+                    self.supervisor.drive_fault(f"{status.joint} (node {status.node_id}): "
+                                                f"{status.fault_text or status.state}")
 
     def _send(self, tau: np.ndarray) -> None:
         for bus, (_, _, _, ix) in zip(self.buses, self._parts):
@@ -190,12 +204,24 @@ class ControlLoop:
             for bus in self.buses:
                 missing += bus.collect(io_deadline)
             self._gather()
+            self._check_drives()
             t_c0 = time.monotonic_ns()
             t = self.pacer.loop_time(k)
             ref = self.reference(t)
+            soft = 0
+            if self.soft_start_s > 0.0:
+                if self.q_start is None:
+                    self.q_start = self.q.copy()
+                if t < self.soft_start_s:
+                    ref = blend(ref, self.q_start, t, self.soft_start_s)
+                    soft = FLAG_SOFT_START
             reason = self.supervisor.check_feedback(self.q, self.dq, missing)
             tau_ctrl, state = self.controller.step(state, Measurement(self.q.copy(), self.dq.copy()), ref, dt)
-            flags = self.supervisor.limit_torque(tau_ctrl, self.tau_cmd)
+            flags = self.supervisor.limit_torque(tau_ctrl, self.tau_cmd) | soft
+            if flags & FLAG_TORQUE_LIMITED and self.supervisor.torque_limited_cycles == 1:
+                limited = [n for n, a, b in zip(self.supervisor.joint_names, tau_ctrl, self.tau_cmd) if a != b]
+                self.sink.submit_event("warning", "supervisor", f"torque saturated at the limit on {', '.join(limited)} "
+                                       f"(cycle {k}); later saturations are flagged per cycle", self.pacer.stamp_ns(k))
             if reason is not StopReason.NONE or self.supervisor.reason is not StopReason.NONE:
                 self.tau_cmd[:] = 0.0
                 flags |= FLAG_STOPPING
@@ -243,5 +269,6 @@ class ControlLoop:
         res.stop_detail = self.supervisor.detail
         res.interrupted = self.stop_requested
         res.frames_overflow = self.frames.overflow
+        res.torque_limited_cycles = self.supervisor.torque_limited_cycles
         res.elapsed_s = time.monotonic() - started
         return res

@@ -44,6 +44,7 @@ class RunOptions:
     realtime_priority: int = 0
     cpu: int | None = None
     sink_mode: str = "process"
+    faults: tuple[str, ...] = ()  # controller-side --fault specs: nan, joint_limit, saturate
 
 
 def build_controller(cfg: HilConfig) -> Any:
@@ -55,11 +56,16 @@ def build_controller(cfg: HilConfig) -> Any:
     return make_controller(cfg.controller.name, model, 1.0 / cfg.controller.rate_hz, cfg.controller.params)
 
 
-def make_supervisor(cfg: HilConfig) -> Supervisor:
+def make_supervisor(cfg: HilConfig, faults: Any = None) -> Supervisor:
     j = cfg.joints
     limits = JointLimits(torque=np.array([x.torque_limit for x in j]), velocity=np.array([x.velocity_limit for x in j]),
                          position_min=np.array([x.position_min for x in j]),
                          position_max=np.array([x.position_max for x in j]))
+    if faults is not None:  # injected: a limit the arm will reach, a torque it will saturate
+        for i, value in faults.position_max.items():
+            limits.position_max[i] = value
+        for i, value in faults.torque_limit.items():
+            limits.torque[i] = value
     return Supervisor(limits, missing_frame_limit=cfg.safety.missing_frame_limit, joint_names=cfg.joint_names)
 
 
@@ -76,7 +82,15 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
     """Run the controller; returns the process exit code (0, or a StopReason value on a fault)."""
     from hil.sink import RecorderSpec, RecordSink, TelemetrySpec
 
+    from hil.faults import NanAfter, controller_faults, plan_faults
+
+    plan = plan_faults(opts.faults, cfg.joint_names)
+    if plan.hub or plan.plant or plan.process:
+        raise HilError("hil run --fault takes controller faults only (nan, joint_limit, saturate)")
+    injected = controller_faults(plan.controller, cfg.joint_names)
     controller = build_controller(cfg)
+    if injected.nan_from_s is not None:
+        controller = NanAfter(controller, injected.nan_from_s)
     reference = scenario_reference(cfg.scenario).at
     rate = cfg.controller.rate_hz
     n_cycles = None if opts.duration_s is None else int(round(opts.duration_s * rate))
@@ -124,10 +138,10 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
         for w in warnings:
             sink.submit_event("warning", "realtime", w, time.time_ns())
         loop = ControlLoop(buses=cyclic, joint_map=JointMap(tuple(g.indices for g in groups)), controller=controller,
-                           reference=reference, supervisor=make_supervisor(cfg), pacer=make_pacer(opts.clock, 1.0 / rate),
+                           reference=reference, supervisor=make_supervisor(cfg, injected), pacer=make_pacer(opts.clock, 1.0 / rate),
                            sink=sink, frames=frames, n_joints=len(cfg.joints),
                            collect_timeout_s=LOCKSTEP_COLLECT_TIMEOUT_S, lockstep=opts.clock == "lockstep",
-                           progress=opts.progress)
+                           progress=opts.progress, soft_start_s=cfg.safety.soft_start_s)
         previous = {sig: signal.signal(sig, lambda *_: loop.request_stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             result = loop.run(n_cycles)
@@ -175,12 +189,14 @@ def loop_summary(cfg: HilConfig, opts: RunOptions, res: LoopResult, frames: Fram
         "exit_code": exit_code,
         "stop_reason": res.stop_reason.name,
         "stop_detail": res.stop_detail,
+        "torque_limited_cycles": res.torque_limited_cycles,
         "loop": {
             "rate_hz": rate,
             "cycles": res.cycles,
             "elapsed_s": res.elapsed_s,
             "late_us_p50": res.late.percentile_us(50),
             "late_us_p99": res.late.percentile_us(99),
+            "late_us_p999": res.late.percentile_us(99.9),
             "late_us_max": res.late.max_ns / 1000.0,
             "compute_us_p50": res.compute.percentile_us(50),
             "compute_us_p99": res.compute.percentile_us(99),

@@ -85,3 +85,6 @@ class Supervisor:
 
     def drive_fault(self, detail: str) -> StopReason:
         return self._stop(StopReason.DRIVE_FAULT, detail)
+
+    def bus_error(self, detail: str) -> StopReason:
+        return self._stop(StopReason.BUS_ERROR, detail)

@@ -33,6 +33,7 @@ class EmulatedBus:
     bus: can.BusABC
     group: Any  # Cia402DeviceGroup | MitDeviceGroup: handle, is_sync, torques, set_state, on_sync, poll, close
     indices: tuple[int, ...]
+    silencer: "SilenceableBus | None" = None  # what the group sends through, to make drives go silent
 
 
 @dataclass
@@ -43,9 +44,47 @@ class EmulatorStats:
     errors: list[str] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class DriveFaultEvent:
+    """A scheduled drive-side fault: at plant time `at_s`, joint `index` faults (EMCY `code`)
+    or, with code None, goes silent (lost power: no heartbeat, no PDOs, no replies)."""
+
+    at_s: float
+    index: int
+    code: int | None
+
+
+class SilenceableBus:
+    """The device side's view of a bus, with frames of silenced nodes swallowed.
+
+    Why a proxy: a dead drive sends nothing; the device group keeps running its state machine,
+    but nothing it says reaches the wire.
+    """
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self._bus = bus
+        self.silenced: set[int] = set()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.silenced and _sender_node(msg) in self.silenced:
+            return
+        self._bus.send(msg, timeout)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._bus, name)
+
+
+def _sender_node(msg: can.Message) -> int:
+    """Node id of a device-side frame: CANopen puts it in the id, MIT replies in data[0]."""
+    if msg.arbitration_id >= 0x080:
+        return msg.arbitration_id & 0x7F
+    return msg.data[0] & 0x0F if msg.data else -1
+
+
 class Emulator:
     def __init__(self, plant: ArmPlant, buses: Sequence[EmulatedBus], *, clock: str, period_s: float,
-                 on_trigger: Callable[[float], None] | None = None) -> None:
+                 on_trigger: Callable[[float], None] | None = None,
+                 faults: Sequence[DriveFaultEvent] = ()) -> None:
         if clock not in CLOCKS:
             raise EmulatorError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.plant = plant
@@ -56,8 +95,14 @@ class Emulator:
         self.stats = EmulatorStats()
         self._stop = threading.Event()
         self._tau = np.zeros(plant.q.size)
-        self._released = False  # brakes released at the first cycle trigger
+        self._released = False  # the arm's clock starts at the first cycle trigger
         self._t0 = 0.0
+        # holding brakes: a joint whose drive is not enabled is held where it was when the
+        # drive let go (real arms brake on disable and on fault)
+        self._braked = np.ones(plant.q.size, dtype=bool)
+        self._brake_q = plant.q
+        self._faults = sorted(faults, key=lambda f: f.at_s)
+        self.fired: list[DriveFaultEvent] = []
         sync_buses = [eb for eb in self.buses if _uses_sync(eb)]
         #: the bus whose SYNC marks the cycle; None when no bus uses SYNC (MIT rounds do)
         self._primary: EmulatedBus | None = sync_buses[0] if sync_buses else None
@@ -65,6 +110,11 @@ class Emulator:
 
     def stop(self) -> None:
         self._stop.set()
+
+    @property
+    def braked(self) -> np.ndarray:
+        """Per joint: is its holding brake on (drive not enabled)?"""
+        return self._braked.copy()
 
     # -- physics ---------------------------------------------------------------------------
     def _torques(self) -> np.ndarray:
@@ -78,20 +128,61 @@ class Emulator:
             ix = list(eb.indices)
             eb.group.set_state(q[ix], dq[ix])
 
+    def _update_brakes(self) -> None:
+        enabled = np.zeros(self._braked.size, dtype=bool)
+        for eb in self.buses:
+            enabled[list(eb.indices)] = eb.group.enabled()
+        engage = ~enabled & ~self._braked
+        if engage.any():
+            self._brake_q[engage] = self.plant.q[engage]
+        self._braked = ~enabled
+
+    def _apply_brakes(self) -> None:
+        if self._braked.any():
+            q, dq = self.plant.q, self.plant.dq
+            q[self._braked] = self._brake_q[self._braked]
+            dq[self._braked] = 0.0
+            self.plant.reset(q, dq)
+
+    def _move(self, duration: float) -> None:
+        """Integrate the arm for `duration`, then hold the braked joints."""
+        self._update_brakes()
+        if duration > 0:
+            self.plant.advance(self._torques().copy(), duration)
+        self._apply_brakes()
+        self._fire_faults()
+
+    def _fire_faults(self) -> None:
+        while self._faults and self._faults[0].at_s <= self.plant.t:
+            f = self._faults.pop(0)
+            for eb in self.buses:
+                if f.index in eb.indices:
+                    local = eb.indices.index(f.index)
+                    if f.code is None and eb.silencer is not None:
+                        eb.silencer.silenced.add(eb.group.node_ids()[local])
+                    elif f.code is not None:
+                        try:
+                            eb.group.inject_fault(local, f.code)
+                        except VirtualBusError:  # MIT error codes are one byte or a nibble
+                            eb.group.inject_fault(local, 1)
+            self.fired.append(f)
+
     def _advance_realtime(self, now: float) -> None:
         if not self._released:
             return
         target = now - self._t0
         if target > self.plant.t:
-            self.plant.advance_to(target, self._torques().copy())
+            self._move(target - self.plant.t)
 
     def _trigger(self, now: float) -> None:
         """A cycle boundary: the arm moves on, then the drives sample it."""
         if not self._released:
-            self._released = True
-            self._t0 = now
+            self._update_brakes()
+            if not self._braked.all():  # the arm's time starts with the first enabled drive
+                self._released = True
+                self._t0 = now
         elif self.clock == "lockstep":
-            self.plant.advance(self._torques().copy(), self.period_s)
+            self._move(self.period_s)
         else:
             self._advance_realtime(now)
         self.stats.triggers += 1
