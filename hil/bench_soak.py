@@ -1,0 +1,308 @@
+"""`hil bench soak`: the full HIL (hub, plant, controller processes) for a long realtime run,
+watching the controller's memory and proving afterwards that no cycle went missing.
+
+Why its own orchestration instead of hil.demo.run_demo: run_demo reads the whole recording
+back into memory for its metrics (millions of frames after ten minutes), and it does not hand
+out the controller's pid. The children are started exactly as run_demo starts them.
+
+Memory is the VmRSS line of /proc/<pid>/status (no psutil), sampled every ``sample_s``. The
+first ``warmup_s`` are left out of the growth numbers: imports, the Zenoh session, the sink's
+rings and numpy's first allocations all land there. Growth is reported two ways: last minus
+first sample after the warm-up, and the least-squares slope in MB/min (robust to the
+sawtooth of the allocator).
+
+Sequence check: the recording is streamed record by record (never held in memory); every
+cycle channel must carry sequence numbers 0, 1, 2, ... without a gap or a repeat, each cycle
+must have its frames, and the file must end with a footer (clean stop).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.errors import HilError
+
+CYCLE_TOPICS = ("/joint_states", "/controller", "/timing")
+FRAME_TOPIC = "/can/frames"
+DEFAULT_SAMPLE_S = 1.0
+DEFAULT_WARMUP_S = 60.0
+
+
+class SoakError(HilError):
+    """The soak could not run (a child failed to start, the recording is missing)."""
+
+
+@dataclass(frozen=True)
+class SoakOptions:
+    duration_s: float
+    out_dir: str | None = None
+    json_path: str | None = None
+    sample_s: float = DEFAULT_SAMPLE_S
+    warmup_s: float | None = None  # None: min(60 s, a fifth of the run)
+
+
+def read_rss_kb(pid: int) -> int | None:
+    """VmRSS of a process in kB, None once it is gone (or a kernel thread without one)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def memory_growth(samples: list[tuple[float, int]], warmup_s: float) -> dict[str, Any]:
+    """Growth after the warm-up from (seconds since start, RSS kB) samples."""
+    if not samples:
+        return {"samples": 0}
+    t = np.array([s[0] for s in samples], dtype=float)
+    mb = np.array([s[1] for s in samples], dtype=float) / 1024.0
+    after = t >= warmup_s
+    out: dict[str, Any] = {"samples": int(len(t)), "rss_mb_start": float(mb[0]), "rss_mb_max": float(mb.max()),
+                           "rss_mb_end": float(mb[-1]), "warmup_s": warmup_s, "samples_after_warmup": int(after.sum())}
+    if after.sum() >= 2:
+        ta, ma = t[after], mb[after]
+        slope = float(np.polyfit(ta / 60.0, ma, 1)[0])
+        out |= {"rss_mb_after_warmup": float(ma[0]), "growth_mb": float(ma[-1] - ma[0]),
+                "growth_mb_per_min": float((ma[-1] - ma[0]) / max((ta[-1] - ta[0]) / 60.0, 1e-9)),
+                "slope_mb_per_min": slope, "window_s": float(ta[-1] - ta[0])}
+    return out
+
+
+def check_sequences(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Stream an MCAP recording: per cycle channel, are the sequences 0..N-1 without gaps?"""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Footer, Message
+    from mcap.stream_reader import StreamReader
+
+    channels: dict[int, str] = {}
+    expect = {topic: 0 for topic in CYCLE_TOPICS}
+    gaps = {topic: 0 for topic in CYCLE_TOPICS}
+    first_gap: dict[str, Any] = {}
+    frame_count = 0
+    frame_backwards = 0
+    frame_last = 0
+    frame_cycles_seen = 0  # distinct cycles that carried at least one frame
+    complete = False
+    error = ""
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Message):
+                    topic = channels.get(record.channel_id)
+                    seq = record.sequence
+                    if topic == FRAME_TOPIC:
+                        frame_count += 1
+                        if seq < frame_last:
+                            frame_backwards += 1
+                        elif seq > frame_last or frame_cycles_seen == 0:
+                            frame_cycles_seen += 1
+                            frame_last = seq
+                    elif topic in expect:
+                        if seq != expect[topic]:
+                            gaps[topic] += 1
+                            first_gap.setdefault(topic, {"expected": expect[topic], "got": seq})
+                        expect[topic] = seq + 1
+                elif isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Footer):
+                    complete = True
+    except OSError as err:
+        raise SoakError(f"{path}: cannot read the recording: {err}") from err
+    except (McapError, ValueError, EOFError) as err:
+        error = f"{type(err).__name__}: {err}"
+    counts = {topic: expect[topic] for topic in CYCLE_TOPICS}
+    cycles = counts["/timing"]
+    contiguous = (not any(gaps.values()) and len(set(counts.values())) == 1 and frame_backwards == 0
+                  and frame_cycles_seen == cycles and complete and not error)
+    return {"contiguous": contiguous, "complete": complete, "cycles": cycles, "counts": counts, "gaps": gaps,
+            "first_gap": first_gap or None, "frames": frame_count, "frame_cycles": frame_cycles_seen,
+            "frame_seq_backwards": frame_backwards, "error": error}
+
+
+class _Sampler:
+    """RSS of named pids every sample_s until stopped (a thread; waits on an Event, never sleeps)."""
+
+    def __init__(self, pids: dict[str, int], sample_s: float) -> None:
+        self.pids = pids
+        self.sample_s = sample_s
+        self.samples: dict[str, list[tuple[float, int]]] = {name: [] for name in pids}
+        self.stop = threading.Event()
+        self.t0 = time.monotonic()
+        self.thread = threading.Thread(target=self._run, name="soak-rss", daemon=True)
+
+    def _run(self) -> None:
+        while True:
+            now = time.monotonic() - self.t0
+            for name, pid in self.pids.items():
+                rss = read_rss_kb(pid)
+                if rss is not None:
+                    self.samples[name].append((now, rss))
+            if self.stop.wait(self.sample_s):
+                return
+
+
+def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
+    """Run hub(s) + plant + controller in realtime for opts.duration_s; the report as a dict."""
+    from hil.demo import HUB_READY_TIMEOUT_S, PLANT_READY_TIMEOUT_S, choose_zenoh_listen
+    from hil.procs import Child
+    from hil.service import run_dir
+
+    say = log or (lambda m: print(m, file=sys.stderr))
+    if not opts.duration_s > 0:
+        raise SoakError(f"--duration must be > 0 s, got {opts.duration_s}")
+    warmup = opts.warmup_s if opts.warmup_s is not None else min(DEFAULT_WARMUP_S, opts.duration_s / 5.0)
+    out = run_dir(cfg, opts.out_dir)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    sockets = Path(tempfile.mkdtemp(prefix="hil-soak-", dir="/tmp"))
+    children: list[Child] = []
+    pids: dict[str, int] = {}
+    try:
+        overrides: dict[str, tuple[str, str]] = {}
+        for b in cfg.buses:
+            if b.interface == "hilbus" and b.channel == "auto":
+                path = str(sockets / f"{b.name}.sock")
+                args = ["--socket", path, "--bitrate", str(b.bitrate), "--timing", "realtime",
+                        "--stats-json", str(out / f"hub-{b.name}.json")]
+                if b.fd:
+                    args += ["--fd", "--data-bitrate", str(b.data_bitrate)]
+                hub = Child.python(f"hub {b.name}", "virtual_bus.hub", args, log_path=str(logs / f"hub-{b.name}.log"))
+                children.append(hub)
+                hub.wait_line("READY", HUB_READY_TIMEOUT_S)
+                pids[f"hub-{b.name}"] = hub.proc.pid
+                overrides[b.name] = ("hilbus", path)
+        bus_args = [a for name, (i, c) in overrides.items() for a in ("--bus", f"{name}={i}:{c}")]
+        plant = Child.python("plant", "hil.cli", ["plant", "--config", cfg.path, "--clock", "realtime",
+                                                  "--stats-json", str(out / "plant.json"), *bus_args],
+                             log_path=str(logs / "plant.log"))
+        children.append(plant)
+        plant.wait_line("READY", PLANT_READY_TIMEOUT_S)
+        pids["plant"] = plant.proc.pid
+        listen = choose_zenoh_listen(cfg, None, lambda m: say(f"warning: {m}"))
+        run_args = ["run", "--config", cfg.path, "--clock", "realtime", "--duration", str(opts.duration_s),
+                    "--out", str(out), "--summary-json", str(out / "controller.json"), "--progress", *bus_args]
+        if listen:
+            run_args += ["--zenoh-listen", listen]
+        ctrl = Child.python("controller", "hil.cli", run_args, log_path=str(logs / "controller.log"))
+        children.append(ctrl)
+        pids = {"controller": ctrl.proc.pid, **pids}
+        sampler = _Sampler(pids, opts.sample_s)
+        sampler.thread.start()
+        say(f"soak: {opts.duration_s:g} s realtime, controller pid {ctrl.proc.pid}, recording in {out}")
+        code = ctrl.stream_lines(lambda line: None)  # PROGRESS lines: read so the pipe never fills
+        sampler.stop.set()
+        sampler.thread.join(timeout=5.0)
+        for c in children:
+            c.stop()
+    finally:
+        for c in children:
+            c.close()
+        shutil.rmtree(sockets, ignore_errors=True)
+    summary_path = out / "controller.json"
+    if not summary_path.exists():
+        raise SoakError(f"the controller exited with code {code} without a summary (see {logs / 'controller.log'})")
+    summary = json.loads(summary_path.read_text())
+    recording = summary.get("recording")
+    if not recording or not Path(recording).exists():
+        raise SoakError(f"no recording was written (controller exit code {code})")
+    sequences = check_sequences(recording)
+    loop = summary["loop"]
+    rate = float(loop["rate_hz"])
+    expected = int(round(opts.duration_s * rate))
+    memory = {name: memory_growth(s, warmup) for name, s in sampler.samples.items()}
+    report = {
+        "duration_s": opts.duration_s,
+        "config": cfg.path,
+        "recording": recording,
+        "exit_code": code,
+        "stop_reason": summary.get("stop_reason"),
+        "cycles": loop["cycles"],
+        "cycles_expected": expected,
+        "missed": loop["missed"],
+        "missing_frames": loop["missing_frames"],
+        "late_us_p50": loop["late_us_p50"],
+        "late_us_p99": loop["late_us_p99"],
+        "late_us_max": loop["late_us_max"],
+        "compute_us_p99": loop["compute_us_p99"],
+        "recording_stats": summary.get("recording_stats"),
+        "memory": memory,
+        "sequences": sequences,
+        "contiguous": bool(sequences["contiguous"] and sequences["cycles"] == loop["cycles"]),
+        "machine": {"cpus": os.cpu_count(), "loadavg_end": list(os.getloadavg())},
+    }
+    report["ok"] = bool(report["contiguous"] and code == 0 and loop["cycles"] == expected)
+    if opts.json_path:
+        Path(opts.json_path).write_text(json.dumps(report, indent=2))
+    return report
+
+
+def format_report(r: dict[str, Any]) -> str:
+    c = r["memory"].get("controller", {})
+    s = r["sequences"]
+    lines = [
+        f"soak   {r['duration_s']:g} s · {r['cycles']}/{r['cycles_expected']} cycles · missed {r['missed']} · "
+        f"missing frames {r['missing_frames']} · late p99 {r['late_us_p99']:.0f} µs, max {r['late_us_max']:.0f} µs",
+        f"memory controller RSS {c.get('rss_mb_start', float('nan')):.1f} -> {c.get('rss_mb_end', float('nan')):.1f} MB; "
+        f"after {c.get('warmup_s', 0):g} s warm-up: {c.get('growth_mb', float('nan')):+.2f} MB "
+        f"({c.get('slope_mb_per_min', float('nan')):+.3f} MB/min fitted)",
+        f"record {s['cycles']} cycles, {s['frames']} frames, contiguous {s['contiguous']}, complete {s['complete']}"
+        + (f", gaps {s['gaps']}" if any(s["gaps"].values()) else ""),
+    ]
+    return "\n".join(lines)
+
+
+def cmd_soak(args: argparse.Namespace) -> int:
+    from hil.cli import _config
+
+    cfg = _config(args)
+    report = run_soak(cfg, SoakOptions(duration_s=args.duration, out_dir=args.out, json_path=args.json,
+                                       sample_s=args.sample_s, warmup_s=args.warmup_s))
+    print(format_report(report))
+    return 0 if report["ok"] else 1
+
+
+def register_bench(bench_subparsers: Any) -> None:
+    """Add `soak` to the `hil bench` subcommands (called by hil.cli_bench)."""
+    p = bench_subparsers.add_parser("soak", help="long realtime HIL run: memory growth, contiguous recording")
+    p.add_argument("--config", default="configs/arm3dof.toml", help="service config TOML (default: %(default)s)")
+    p.add_argument("--duration", type=float, required=True, help="seconds of realtime control")
+    p.add_argument("--out", help="run directory (default: runs/<time>-<robot>)")
+    p.add_argument("--json", help="write the report as one JSON object here")
+    p.add_argument("--sample-s", type=float, default=DEFAULT_SAMPLE_S, help="RSS sampling period (default %(default)s s)")
+    p.add_argument("--warmup-s", type=float, default=None,
+                   help="leave the first seconds out of the growth numbers (default: min(60, duration/5))")
+    p.set_defaults(func=cmd_soak)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m hil.bench_soak soak ...` (the same command, for when hil bench is not there)."""
+    parser = argparse.ArgumentParser(prog="hil bench")
+    sub = parser.add_subparsers(dest="bench", required=True)
+    register_bench(sub)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except HilError as err:
+        print(f"hil bench soak: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except (ValueError, OSError) as err:
+        print(f"hil bench soak: error: {err}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
