@@ -1,0 +1,183 @@
+"""`hil bench bus`: the highest rate the loop sustains on the bit-timed hub, next to the wire's limit.
+
+The limit is physics: the sum of one cycle's frame times at the bitrate(s) (virtual_bus.timing,
+nominal stuffing as the hub models it) -- at 100 % load, no host latency. The achieved rate is
+found by bisection with short realtime runs; "sustains" = misses <= 0.1 %, no missing frame,
+and the run ended normally. Both are reported as achieved / limit.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from hil.bench_common import config_variant, loop_numbers, machine_info, run_hil, write_json
+from hil.bench_loop import DEFAULT_PRIORITY, default_cpu
+from hil.config import HilConfig, load_config
+from virtual_bus.timing import duration_s, phase_bits
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CASES = {"cia402": "arm3dof.toml", "mit": "arm3dof_mit.toml", "mit_fd": "arm3dof_mit_fd.toml"}
+TWO_BUS_CONFIG = "arm6dof_2bus.toml"
+MAX_MISS_RATE = 0.001
+#: CiA 402 TPDO2 (statusword + torque) goes out every 10th SYNC (drivers.cia402.codec)
+TPDO2_EVERY = 10
+
+
+class FrameKind(NamedTuple):
+    """One kind of frame in a cycle: wire format, payload bytes, and how many per cycle."""
+
+    label: str
+    fd: bool
+    length: int
+    per_cycle: float
+
+
+def cycle_frames(cfg: HilConfig, bus_name: str) -> list[FrameKind]:
+    """The frames one control cycle puts on a bus (the drivers' cyclic traffic, nothing else)."""
+    joints = [j for j in cfg.joints if j.bus == bus_name]
+    if not joints:
+        return []
+    n = len(joints)
+    bus = cfg.bus(bus_name)
+    if joints[0].protocol == "cia402":
+        return [FrameKind("SYNC", False, 0, 1), FrameKind("RPDO1 cw+torque", False, 4, n),
+                FrameKind("TPDO1 pos+vel", False, 8, n), FrameKind("TPDO2 sw+torque", False, 4, n / TPDO2_EVERY)]
+    from drivers.mit.codec import ReplyFlavour
+    from drivers.mit.models import reply_flavour_for_model
+
+    reply = 8 if reply_flavour_for_model(joints[0].motor_model) is ReplyFlavour.DAMIAO else 6
+    return [FrameKind("MIT command", bus.fd, 8, n), FrameKind("MIT reply", bus.fd, reply, n)]
+
+
+def bus_limit(cfg: HilConfig) -> dict[str, Any]:
+    """Per bus: bits and µs of one cycle, and the highest rate the wire carries (100 % load)."""
+    out: dict[str, Any] = {}
+    for b in cfg.buses:
+        frames = cycle_frames(cfg, b.name)
+        if not frames:
+            continue
+        data_rate = b.data_bitrate if b.fd else None
+        t = sum(f.per_cycle * duration_s(f.fd, False, f.length, f.fd, b.bitrate, data_rate) for f in frames)
+        t_worst = sum(f.per_cycle * duration_s(f.fd, False, f.length, f.fd, b.bitrate, data_rate, True) for f in frames)
+        bits = sum(f.per_cycle * sum(phase_bits(f.fd, False, f.length)) for f in frames)
+        out[b.name] = {"frames": [f._asdict() for f in frames], "bits_per_cycle": bits,
+                       "us_per_cycle": t * 1e6, "us_per_cycle_worst": t_worst * 1e6,
+                       "limit_hz": 1.0 / t, "limit_hz_worst_stuffing": 1.0 / t_worst,
+                       "bitrate": b.bitrate, "data_bitrate": data_rate}
+    return out
+
+
+def sustains(loop: dict[str, Any]) -> bool:
+    return (loop["exit_code"] == 0 and loop["cycles"] > 0 and loop["miss_rate"] <= MAX_MISS_RATE
+            and loop["missing_frames"] == 0)
+
+
+def trial(config: str, root: Path, rate: float, *, duration_s: float, priority: int, cpu: int | None,
+          tag: str) -> dict[str, Any]:
+    variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate)
+    loop = loop_numbers(run_hil(variant, root / f"{tag}-{rate:.0f}", duration_s=duration_s, priority=priority, cpu=cpu))
+    loop["sustained"] = sustains(loop)
+    return loop
+
+
+def search_rate(config: str, root: Path, *, duration_s: float, steps: int, priority: int, cpu: int | None,
+                tag: str, log=print) -> dict[str, Any]:
+    """Bisection between a rate that sustains and the wire's limit (which cannot be exceeded)."""
+    cfg = load_config(config)
+    limits = bus_limit(cfg)
+    limit = min(v["limit_hz"] for v in limits.values())
+    trials: list[dict[str, Any]] = []
+
+    def run(rate: float) -> bool:
+        t = trial(config, root, rate, duration_s=duration_s, priority=priority, cpu=cpu, tag=tag)
+        t["rate_hz"] = rate
+        trials.append(t)
+        log(f"    {tag}: {rate:7.0f} Hz ({rate / limit:5.1%} of the limit): "
+            f"{'sustained' if t['sustained'] else 'NOT sustained'} (missed {t['missed']}/{t['cycles']}, "
+            f"missing frames {t['missing_frames']}, late p99 {t['late_us']['p99']} µs, stop {t['stop_reason']})")
+        return t["sustained"]
+
+    lo, hi = 0.5 * limit, limit
+    while not run(lo):  # find a floor that works (halve, a few times at most)
+        hi, lo = lo, lo / 2
+        if lo < 50:
+            lo = 0.0
+            break
+    if lo > 0 and run(hi):
+        lo = hi
+    else:
+        for _ in range(steps):
+            mid = (lo + hi) / 2
+            if run(mid):
+                lo = mid
+            else:
+                hi = mid
+    return {"config": config, "limit_hz": limit, "buses": limits, "achieved_hz": lo,
+            "achieved_over_limit": lo / limit, "resolution_hz": hi - lo, "trials": trials}
+
+
+def bench_bus(*, cases: tuple[str, ...] = tuple(CASES), duration_s: float = 3.0, steps: int = 4,
+              two_bus: bool = True, two_bus_duration_s: float = 10.0, priority: int = DEFAULT_PRIORITY,
+              cpu: int | None = None, work_dir: str | None = None, log=print) -> dict[str, Any]:
+    cpu = default_cpu() if cpu is None else cpu
+    root = Path(work_dir or tempfile.mkdtemp(prefix="hil-bench-bus-"))
+    root.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {"bench": "bus", "machine": machine_info(), "priority": priority, "cpu": cpu,
+                              "trial_duration_s": duration_s, "max_miss_rate": MAX_MISS_RATE, "cases": {}}
+    for name in cases:
+        config = str(CONFIG_DIR / CASES[name])
+        log(f"{name}: searching the highest sustained rate ({config})")
+        report["cases"][name] = search_rate(config, root, duration_s=duration_s, steps=steps, priority=priority,
+                                            cpu=cpu, tag=name, log=log)
+    if two_bus:
+        config = str(CONFIG_DIR / TWO_BUS_CONFIG)
+        log(f"6-DOF over two buses at 1 kHz ({config}, {two_bus_duration_s:g} s)")
+        t = trial(config, root, 1000.0, duration_s=two_bus_duration_s, priority=priority, cpu=cpu, tag="arm6dof")
+        limits = bus_limit(load_config(config))
+        report["two_bus_1khz"] = {"config": config, "loop": t, "buses": limits,
+                                  "load_at_1khz": {k: 1000.0 / v["limit_hz"] for k, v in limits.items()}}
+        log(f"    sustained {t['sustained']}: missed {t['missed']}/{t['cycles']}, missing frames "
+            f"{t['missing_frames']}, late p99 {t['late_us']['p99']} µs, compute p50 {t['compute_us']['p50']} µs")
+    ratios = [c["achieved_over_limit"] for c in report["cases"].values()]
+    report["min_achieved_over_limit"] = min(ratios) if ratios else None
+    report["targets"] = {"achieved_over_limit>=0.95": {k: c["achieved_over_limit"] >= 0.95
+                                                       for k, c in report["cases"].items()}}
+    return report
+
+
+def print_bus_report(rep: dict[str, Any], log=print) -> None:
+    for name, c in rep["cases"].items():
+        b = next(iter(c["buses"].values()))
+        log(f"{name:7s}: achieved {c['achieved_hz']:.0f} Hz / limit {c['limit_hz']:.0f} Hz = "
+            f"{c['achieved_over_limit']:.1%} (±{c['resolution_hz']:.0f} Hz); wire {b['us_per_cycle']:.0f} µs/cycle "
+            f"({b['bits_per_cycle']:.0f} bits)")
+    if "two_bus_1khz" in rep:
+        t = rep["two_bus_1khz"]
+        loads = ", ".join(f"{k} {v:.0%}" for k, v in t["load_at_1khz"].items())
+        log(f"6-DOF, 2 buses, 1 kHz: sustained {t['loop']['sustained']} (missed {t['loop']['missed']}/"
+            f"{t['loop']['cycles']}, missing frames {t['loop']['missing_frames']}); wire load {loads}")
+
+
+def register_bus(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bus", help="highest sustained rate vs the frame-bit limit: CiA 402, MIT, CAN FD; 6-DOF on 2 buses")
+    p.add_argument("--case", action="append", choices=tuple(CASES), help="only these cases (repeatable; default all)")
+    p.add_argument("--duration", type=float, default=3.0, help="seconds per bisection run (default %(default)s)")
+    p.add_argument("--steps", type=int, default=4, help="bisection steps after the bracket (default %(default)s)")
+    p.add_argument("--no-two-bus", action="store_true", help="skip the 6-DOF two-bus run")
+    p.add_argument("--two-bus-duration", type=float, default=10.0, help="seconds of the 6-DOF run (default %(default)s)")
+    p.add_argument("--priority", type=int, default=DEFAULT_PRIORITY, help="SCHED_FIFO priority of the loop (default %(default)s)")
+    p.add_argument("--cpu", type=int, default=None, help="CPU of the loop (default: the last one)")
+    p.add_argument("--work-dir", help="keep configs and run directories here (default: a temp dir)")
+    p.add_argument("--json", help="write the report here")
+    p.set_defaults(func=_cmd_bus)
+
+
+def _cmd_bus(args: argparse.Namespace) -> int:
+    rep = bench_bus(cases=tuple(args.case or CASES), duration_s=args.duration, steps=args.steps,
+                    two_bus=not args.no_two_bus, two_bus_duration_s=args.two_bus_duration, priority=args.priority,
+                    cpu=args.cpu, work_dir=args.work_dir)
+    print_bus_report(rep)
+    write_json(args.json, rep)
+    return 0

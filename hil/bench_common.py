@@ -1,0 +1,348 @@
+"""What every `hil bench` needs: the machine, config variants, the cyclictest floor, demo runs.
+
+Benchmarks are measurements, never tests: nothing here asserts a time. Numbers that matter
+are ratios taken in the same run (the loop against cyclictest, on against off), because the
+absolute values on a shared 2-vCPU VM move with whatever else runs.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from hil.errors import HilError
+
+CYCLICTEST_INSTALL_HINT = "cyclictest not found: install Debian's rt-tests (apt-get install -y rt-tests)"
+
+
+class BenchError(HilError):
+    """A benchmark could not run (a config, a child process); the message says which."""
+
+
+# --- the machine --------------------------------------------------------------------------
+
+def machine_info() -> dict[str, Any]:
+    """Where the numbers came from: CPUs, model, kernel (and whether it is PREEMPT_RT), load."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    uname = platform.uname()
+    cmdline = _read("/proc/cmdline")
+    preempt = _read("/sys/kernel/realtime").strip() == "1" or "PREEMPT_RT" in uname.version
+    return {
+        "nproc": os.cpu_count(), "cpu_model": model, "kernel": uname.release, "kernel_version": uname.version,
+        "preempt_rt": preempt, "isolcpus": next((w for w in cmdline.split() if w.startswith("isolcpus")), None),
+        "loadavg": list(os.getloadavg()), "python": platform.python_version(),
+        "hypervisor": "hypervisor" in _read("/proc/cpuinfo"),
+    }
+
+
+def _read(path: str) -> str:
+    try:
+        return Path(path).read_text()
+    except OSError:
+        return ""
+
+
+# --- config variants ----------------------------------------------------------------------
+
+def config_variant(src: str | Path, dest_dir: str | Path, *, name: str, rate_hz: float | None = None,
+                   telemetry: bool | None = None, recording: bool | None = None,
+                   bus: Mapping[str, Any] | None = None) -> str:
+    """A copy of a service config with a few fields changed, written under dest_dir.
+
+    Paths in the original are relative to its directory, so they are made absolute first; the
+    copy goes through the same validation as any config when the demo loads it.
+    """
+    src = Path(src).resolve()
+    data = tomllib.loads(src.read_text())
+    base = src.parent
+    robot = data.setdefault("robot", {})
+    scenario = robot.get("scenario", "")
+    if scenario.endswith(".toml"):
+        robot["scenario"] = str((base / scenario).resolve())
+    tel = data.setdefault("telemetry", {})
+    if tel.get("zenoh_config"):
+        tel["zenoh_config"] = str((base / tel["zenoh_config"]).resolve())
+    if rate_hz is not None:
+        data.setdefault("controller", {})["rate_hz"] = float(rate_hz)
+    if telemetry is not None:
+        tel["enabled"] = telemetry
+    if recording is not None:
+        data.setdefault("recording", {})["enabled"] = recording
+    if bus:
+        for b in data.get("bus", []):
+            b.update(bus)
+    path = Path(dest_dir) / f"{name}.toml"
+    path.write_text(dump_toml(data))
+    return str(path)
+
+
+def dump_toml(data: Mapping[str, Any]) -> str:
+    """Enough TOML for service configs: scalars, lists of scalars, tables, arrays of tables."""
+    out = io.StringIO()
+    scalars = {k: v for k, v in data.items() if not isinstance(v, (dict, list)) or _scalar_list(v)}
+    for k, v in scalars.items():
+        out.write(f"{k} = {_value(v)}\n")
+    for k, v in data.items():
+        if k in scalars:
+            continue
+        if isinstance(v, dict):
+            _table(out, k, v, array=False)
+        else:
+            for item in v:
+                _table(out, k, item, array=True)
+    return out.getvalue()
+
+
+def _table(out: io.StringIO, key: str, table: Mapping[str, Any], *, array: bool) -> None:
+    out.write(f"\n[[{key}]]\n" if array else f"\n[{key}]\n")
+    nested = {}
+    for k, v in table.items():
+        if isinstance(v, dict):
+            nested[k] = v
+        else:
+            out.write(f"{k} = {_value(v)}\n")
+    for k, v in nested.items():
+        _table(out, f"{key}.{k}", v, array=False)
+
+
+def _scalar_list(v: Any) -> bool:
+    return isinstance(v, list) and all(not isinstance(x, (dict, list)) for x in v)
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    raise BenchError(f"config variant: cannot write a {type(v).__name__} value as TOML")
+
+
+# --- cyclictest: the machine's floor ------------------------------------------------------
+
+@dataclass
+class Cyclictest:
+    """cyclictest running beside the loop: same interval, same CPU, one priority above it.
+
+    One priority above, so it is never held up by the loop's final spin (which would measure
+    our spin, not the machine); it wakes for a few µs per period, a small cost to the loop.
+    """
+
+    interval_us: int
+    duration_s: float
+    priority: int = 0
+    cpu: int | None = None
+    _proc: subprocess.Popen | None = None
+    _dir: str = ""
+
+    @staticmethod
+    def available() -> bool:
+        return shutil.which("cyclictest") is not None
+
+    def start(self) -> bool:
+        if not self.available():
+            return False
+        self._dir = tempfile.mkdtemp(prefix="hil-ct-")
+        loops = max(1, int(self.duration_s * 1e6 / self.interval_us))
+        args = ["cyclictest", "-m", "-q", f"-i{self.interval_us}", f"-l{loops}", "-h", "20000",
+                f"--json={self._dir}/ct.json"]
+        if self.priority > 0:
+            args.append(f"-p{self.priority}")
+        if self.cpu is not None:
+            args.append(f"-a{self.cpu}")
+        self._proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        return True
+
+    def result(self, timeout: float = 30.0) -> dict[str, Any] | None:
+        """Wait for it; its latency distribution in µs (p50/p99/p999/max), or None if it failed."""
+        if self._proc is None:
+            return None
+        try:
+            _, err = self._proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            _, err = self._proc.communicate()
+        try:
+            data = json.loads(Path(self._dir, "ct.json").read_text())
+            thread = data["thread"]["0"]
+        except (OSError, ValueError, KeyError):
+            return {"error": (err or "").strip()[-300:] or f"cyclictest exited with {self._proc.returncode}"}
+        finally:
+            shutil.rmtree(self._dir, ignore_errors=True)
+        hist = {int(k): int(v) for k, v in thread["histogram"].items()}
+        stats = histogram_percentiles(hist, max_us=float(thread["max"]))
+        stats.update(cycles=int(thread["cycles"]), interval_us=self.interval_us, priority=self.priority,
+                     cpu=self.cpu, misses=sum(v for k, v in hist.items() if k > self.interval_us))
+        return stats
+
+
+def histogram_percentiles(hist: Mapping[int, int], *, max_us: float) -> dict[str, float]:
+    """p50/p99/p999 of a {µs bin: count} histogram (cyclictest's, where overflow shows in max)."""
+    total = sum(hist.values())
+    out = {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": max_us}
+    if not total:
+        return out
+    for name, q in (("p50", 0.5), ("p99", 0.99), ("p999", 0.999)):
+        target, seen = q * total, 0
+        for us in sorted(hist):
+            seen += hist[us]
+            if seen >= target:
+                out[name] = float(us)
+                break
+        else:
+            out[name] = max_us
+    return out
+
+
+# --- one HIL run --------------------------------------------------------------------------
+
+def run_hil(config_path: str, out_dir: str | Path, *, duration_s: float, clock: str = "realtime",
+            priority: int = 0, cpu: int | None = None,
+            on_cycle: Callable[[int], None] | None = None, emulator_priority: int | None = None) -> dict[str, Any]:
+    """One `hil demo` run, quietly; the demo result plus the controller's own loop summary.
+
+    emulator_priority: SCHED_FIFO for hub and plant (default: 10 below the loop's, 0 = leave them).
+    """
+    from rich.console import Console
+
+    from hil.config import load_config
+    from hil.demo import DemoOptions, run_demo
+
+    cfg = load_config(config_path)
+    out = Path(out_dir)
+    opts = DemoOptions(clock=clock, duration_s=duration_s, out_dir=str(out), priority=priority, cpu=cpu,
+                       on_cycle=on_cycle)
+    if emulator_priority is None:
+        emulator_priority = max(0, priority - 10) if priority > 0 else 0
+    with EmulatorPriority(emulator_priority) as emu:
+        result = run_demo(cfg, opts, console=Console(stderr=True, quiet=True))
+    result["emulator_priority"] = {"priority": emulator_priority, "threads": len(emu.set), "errors": emu.errors[:5]}
+    summary_path = out / "controller.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    result["controller_summary"] = summary
+    return result
+
+
+def loop_numbers(result: Mapping[str, Any]) -> dict[str, Any]:
+    """The loop's timing from a run: lateness, misses, compute and I/O per cycle."""
+    loop = result.get("controller_summary", {}).get("loop", {})
+    cycles = int(loop.get("cycles", 0))
+    missed = int(loop.get("missed", 0))
+    return {
+        "cycles": cycles, "rate_hz": loop.get("rate_hz"),
+        "late_us": {"p50": loop.get("late_us_p50"), "p99": loop.get("late_us_p99"),
+                    "p999": loop.get("late_us_p999"), "max": loop.get("late_us_max")},
+        "missed": missed, "miss_rate": missed / cycles if cycles else 1.0,
+        "missing_frames": int(loop.get("missing_frames", 0)),
+        "compute_us": {"p50": loop.get("compute_us_p50"), "p99": loop.get("compute_us_p99")},
+        "io_us": {"p50": loop.get("io_us_p50"), "p99": loop.get("io_us_p99")},
+        "exit_code": result.get("exit_code"), "stop_reason": result.get("stop_reason"),
+        "bus_load": result.get("bus", {}).get("loads"),
+    }
+
+
+def ratio(a: float | None, b: float | None) -> float | None:
+    """a / b, with a floor of 1 µs under b (cyclictest's p99 is never below a few µs anyway)."""
+    if a is None or b is None:
+        return None
+    return float(a) / max(float(b), 1.0)
+
+
+def write_json(path: str | None, obj: Any) -> None:
+    if path:
+        Path(path).write_text(json.dumps(obj, indent=2))
+
+
+# --- the emulated hardware gets real-time priority too ------------------------------------
+
+class EmulatorPriority:
+    """Give the hub and plant processes of a run SCHED_FIFO, as the hardware they stand for has.
+
+    On a shared machine a SCHED_OTHER hub or plant waits milliseconds for a CPU when other
+    work runs, and the loop sees missing frames that no real bus would cause. They stay
+    below the loop's priority. Set from outside (every thread of every matching descendant),
+    so the demo itself is unchanged.
+    """
+
+    MATCH = ("virtual_bus.hub", "hil.cli plant")
+
+    def __init__(self, priority: int, poll_s: float = 0.02) -> None:
+        self.priority = priority
+        self.poll_s = poll_s
+        self.set: dict[int, str] = {}
+        self.errors: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="emulator-priority", daemon=True)
+
+    def __enter__(self) -> "EmulatorPriority":
+        if self.priority > 0:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(1.0)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.poll_s):
+            for pid, cmd in _descendants(os.getpid()):
+                if any(m in cmd for m in self.MATCH):
+                    self._apply(pid, cmd)
+
+    def _apply(self, pid: int, cmd: str) -> None:
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        except OSError:
+            return
+        for tid in tids:
+            if tid in self.set:
+                continue
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self.priority))
+                self.set[tid] = cmd
+            except OSError as err:
+                self.errors.append(f"{pid}/{tid}: {err}")
+                self.set[tid] = "error"
+
+
+def _descendants(root: int) -> list[tuple[int, str]]:
+    parents: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+        except OSError:
+            continue
+        parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+    found, frontier = [], {root}
+    while frontier:
+        nxt = {p for p, pp in parents.items() if pp in frontier}
+        for p in nxt:
+            try:
+                cmd = Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            found.append((p, cmd))
+        frontier = nxt
+    return found
