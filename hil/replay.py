@@ -1,0 +1,375 @@
+"""Bit-exact replay of a recording: the recorded state frames through the same controller and
+supervisor, cycle by cycle, and a verdict on whether every torque is the one that was sent.
+
+What is replayed, per cycle k (mirroring hil.runtime.ControlLoop.run):
+
+1. Feedback from the wire, not from the recorded floats: the rx frames of cycle k (TPDO1 for
+   CiA 402, replies for MIT) decoded with the drivers' own codecs and scaling, routed and
+   filtered as the drivers do (error/remote/extended/unknown/malformed frames ignored, the
+   latest frame wins, a joint without a fresh frame keeps its last value). The result must
+   equal the recorded q/dq bit for bit, which proves the record is what the wire said.
+2. The controller, rebuilt from the recording's metadata (name, resolved parameters, rate)
+   on the config's model, steps from its initial state on that feedback and the recorded
+   reference (q_d, dq_d, ddq_d: already soft-start-blended) with the loop's dt.
+3. The supervisor (limits from the config) checks the feedback with the recorded missing
+   count and limits the torque; a stop zeroes tau_cmd as in the loop.
+4. tau_ctrl and tau_cmd are compared with the record as float64 bit patterns (two NaNs count
+   as equal: JSON carries no NaN payload), and the first command frame per joint of the cycle
+   (RPDO1 / MIT command) must equal the bytes re-encoded from the recorded tau_cmd.
+
+A drive fault or bus-off stop is decided from drive status, not from q/dq: a cycle recorded
+with the stopping flag that the replayed supervisor did not stop on is replayed as stopped.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.base import Measurement, Reference
+from hil.errors import HilError
+from hil.record import FRAME_FLAG_ERROR, FRAME_FLAG_EXTENDED, FRAME_FLAG_REMOTE
+
+#: Frames no driver decodes (drivers count them as error/unknown and read nothing from them).
+_IGNORED_FLAGS = FRAME_FLAG_EXTENDED | FRAME_FLAG_ERROR | FRAME_FLAG_REMOTE
+
+
+class ReplayError(HilError):
+    """The recording cannot be replayed (no metadata, config gone, model does not fit)."""
+
+    exit_code = 2
+
+
+@dataclass(frozen=True)
+class Divergence:
+    cycle: int
+    joint: str
+    field: str  # q, dq (decoded frames vs record), tau_ctrl, tau_cmd, command_frame, params
+    recorded: Any
+    replayed: Any
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"cycle": self.cycle, "joint": self.joint, "field": self.field,
+                "recorded": self.recorded, "replayed": self.replayed}
+
+
+@dataclass
+class ReplayResult:
+    identical: bool
+    cycles_compared: int
+    first_divergence: Divergence | None
+    divergent_cycles: int = 0
+    recording: str = ""
+    config: str = ""
+    controller: str = ""
+    complete_recording: bool = True
+    notes: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"identical": self.identical, "cycles_compared": self.cycles_compared,
+                "first_divergence": None if self.first_divergence is None else self.first_divergence.as_dict(),
+                "divergent_cycles": self.divergent_cycles, "recording": self.recording, "config": self.config,
+                "controller": self.controller, "complete_recording": self.complete_recording, "notes": self.notes}
+
+
+def _jsonable(x: float) -> Any:
+    return float(x) if math.isfinite(x) else repr(float(x))
+
+
+# --------------------------------------------------------------------------- the drives' view
+
+
+class _Cia402Side:
+    """TPDO1 -> joint rad, rad/s and RPDO1 re-encoding, exactly as drivers.cia402.drive.Cia402Bus."""
+
+    def __init__(self, group: Any) -> None:
+        from drivers.cia402 import codec
+        from drivers.cia402.codec import CobBase
+        from hil.buses import cia402_joints
+
+        self.codec = codec
+        self.group = group
+        self.joints = cia402_joints(group)
+        self.tpdo1 = {codec.cob_id(CobBase.TPDO1, j.node_id): i for i, j in enumerate(self.joints)}
+        self.rpdo1 = {codec.cob_id(CobBase.RPDO1, j.node_id): i for i, j in enumerate(self.joints)}
+        self.position = [0] * len(self.joints)
+        self.velocity = [0] * len(self.joints)
+
+    def on_rx(self, can_id: int, data: bytes) -> None:
+        i = self.tpdo1.get(can_id)
+        if i is None:
+            return
+        from drivers.errors import ProtocolDecodeError
+
+        try:
+            frame = self.codec.decode_tpdo1(can_id, data)
+        except ProtocolDecodeError:
+            return  # the drive counts it malformed and keeps the last value
+        self.position[i], self.velocity[i] = frame
+
+    def command_joint(self, can_id: int) -> int | None:
+        return self.rpdo1.get(can_id)
+
+    @staticmethod
+    def is_command(data: bytes) -> bool:
+        return True
+
+    def feedback(self, q: np.ndarray, dq: np.ndarray) -> None:
+        for i, joint in enumerate(self.joints):
+            q[i] = joint.scaling.counts_to_rad(self.position[i])
+            dq[i] = joint.scaling.counts_to_rad(self.velocity[i])
+
+    def encode(self, i: int, tau: float) -> bytes:
+        from drivers.cia402.statemachine import Controlword
+
+        joint = self.joints[i]
+        permille = self.codec.torque_permille(float(tau), joint.scaling, joint.max_torque_permille)
+        return self.codec.encode_rpdo1(Controlword.ENABLE_OPERATION, permille)
+
+
+class _MitSide:
+    """Replies -> joint rad, rad/s and command re-encoding, exactly as drivers.mit.drive.MitBus."""
+
+    def __init__(self, group: Any) -> None:
+        from drivers.mit.codec import ReplyFlavour, encode_command
+        from hil.buses import mit_flavour, mit_motors
+
+        self.motors = mit_motors(group)
+        self.flavour = mit_flavour(group)
+        self.damiao = self.flavour is ReplyFlavour.DAMIAO
+        self.route = {(m.master_id, (m.motor_id & 0xF) if self.damiao else m.motor_id): i
+                      for i, m in enumerate(self.motors)}
+        self.master_ids = frozenset(m.master_id for m in self.motors)
+        self.command_ids = {m.motor_id: i for i, m in enumerate(self.motors)}
+        self.templates = [encode_command(0.0, 0.0, 0.0, 0.0, m.ranges.t_min, m.ranges) for m in self.motors]
+        self.q = np.zeros(len(self.motors))
+        self.dq = np.zeros(len(self.motors))
+
+    def on_rx(self, can_id: int, data: bytes) -> None:
+        from drivers.errors import ProtocolDecodeError
+        from drivers.mit.codec import REPLY_DLCS, decode_reply
+
+        if can_id not in self.master_ids or len(data) not in REPLY_DLCS:
+            return
+        i = self.route.get((can_id, (data[0] & 0xF) if self.damiao else data[0]))
+        if i is None:
+            return
+        m = self.motors[i]
+        try:
+            reply = decode_reply(data, m.ranges, flavour=self.flavour, can_id=can_id)
+        except ProtocolDecodeError:
+            return
+        self.q[i] = m.joint_position(reply.position)
+        self.dq[i] = m.joint_velocity(reply.velocity)
+
+    def command_joint(self, can_id: int) -> int | None:
+        return self.command_ids.get(can_id)
+
+    def feedback(self, q: np.ndarray, dq: np.ndarray) -> None:
+        q[:] = self.q
+        dq[:] = self.dq
+
+    def encode(self, i: int, tau: float) -> bytes | None:
+        from drivers.mit.codec import T_BITS, float_to_uint
+
+        m = self.motors[i]
+        tau = float(tau)
+        if not math.isfinite(tau):
+            tau = 0.0
+        t = m.motor_torque(tau)
+        r = m.ranges
+        t = min(max(t, r.t_min), r.t_max)
+        code = float_to_uint(t, r.t_min, r.t_max, T_BITS)
+        tpl = self.templates[i]
+        return tpl[:6] + bytes(((tpl[6] & 0xF0) | (code >> 8), code & 0xFF))
+
+    @staticmethod
+    def is_command(data: bytes) -> bool:
+        from drivers.errors import DriveError
+        from drivers.mit.codec import classify
+
+        try:
+            return classify(data) is None  # special frames (enter/exit motor mode) are not commands
+        except DriveError:
+            return False
+
+
+# --------------------------------------------------------------------------- building
+
+
+def _load_config(meta: dict[str, str], override: str | None, recording: str) -> Any:
+    from hil.config import load_config
+
+    path = override or meta.get("config")
+    if not path:
+        raise ReplayError(f"{recording}: the recording names no config file; pass --config")
+    if override is None and not Path(path).exists():
+        raise ReplayError(f"{recording}: the recorded config {path} no longer exists; pass --config PATH "
+                          "(the same robot, scenario model and limits as the run)")
+    return load_config(path)
+
+
+def _build_controller(cfg: Any, name: str, params: dict[str, Any], rate_hz: float) -> Any:
+    from controller.model import RobotModel
+    from controller.registry import allowed_keys, make_controller
+
+    s = cfg.scenario
+    model = RobotModel.from_urdf(s.model_urdf, mass_scale=s.model_mass_scale)
+    allowed = set(allowed_keys(name))
+    overrides = {k: v for k, v in params.items() if k in allowed}  # pinned ones are checked after
+    return make_controller(name, model, 1.0 / rate_hz, overrides)
+
+
+def replay(path: str | os.PathLike[str], *, config: str | None = None) -> ReplayResult:
+    """Replay a recording written by the HIL loop; see the module doc for what is compared.
+
+    :raises ReplayError: missing metadata, config gone, joints that do not match.
+    :raises RecordingError: the file is not a readable hil recording.
+    """
+    from controller.registry import params_dict
+    from hil.buses import group_joints
+    from hil.pacing import make_pacer
+    from hil.readback import read_recording
+    from hil.service import make_supervisor
+    from hil.supervisor import FLAG_STOPPING, StopReason
+
+    path = os.fspath(path)
+    rec = read_recording(path)
+    meta = rec.metadata.get("hil.run")
+    if meta is None or "controller" not in meta or "rate_hz" not in meta:
+        raise ReplayError(f"{path}: no 'hil.run' metadata (controller, rate_hz, params): not a loop recording")
+    cfg = _load_config(meta, config, path)
+    if list(cfg.joint_names) != list(rec.joint_names):
+        raise ReplayError(f"{path}: recorded joints {rec.joint_names} differ from {cfg.path}'s {list(cfg.joint_names)}")
+    name, rate = meta["controller"], float(meta["rate_hz"])
+    params = json.loads(meta.get("params", "{}"))
+    result = ReplayResult(identical=True, cycles_compared=0, first_divergence=None, recording=path,
+                          config=str(cfg.path), controller=name, complete_recording=rec.complete)
+    controller = _build_controller(cfg, name, params, rate)
+    rebuilt = params_dict(controller)
+    if rebuilt != params:
+        bad = sorted(k for k in set(rebuilt) | set(params) if rebuilt.get(k) != params.get(k))
+        result.identical = False
+        result.first_divergence = Divergence(-1, "", "params", {k: params.get(k) for k in bad},
+                                             {k: rebuilt.get(k) for k in bad})
+        result.notes.append(f"controller parameters differ from the recorded ones: {', '.join(bad)}")
+    supervisor = make_supervisor(cfg)
+    dt = make_pacer(meta.get("clock", "lockstep"), 1.0 / rate).period_ns / 1e9  # the loop's dt, exactly
+
+    n = len(cfg.joints)
+    groups = group_joints(cfg)
+    sides = [(g.bus_index, np.array(g.indices), _Cia402Side(g) if g.protocol == "cia402" else _MitSide(g))
+             for g in groups]
+    by_bus = {bus: (ix, side) for bus, ix, side in sides}
+
+    frames = rec.frames
+    order = np.argsort(frames["cycle"], kind="stable")
+    frames = frames[order]
+    frame_cycles = frames["cycle"]
+    cycles = rec.cycles
+    if not rec.complete and len(frames):
+        # a torn last chunk may hold part of the last cycles' frames: compare only cycles a
+        # later frame proves complete
+        cycles = cycles[cycles["seq"] < frame_cycles[-1]]
+        result.notes.append(f"recording is truncated ({rec.error or 'no footer'}): "
+                            f"replaying the {len(cycles)} cycles whose frames are all in the file")
+    if len(cycles) and cycles["seq"][0] != 0:
+        raise ReplayError(f"{path}: the first recorded cycle is {int(cycles['seq'][0])}, not 0: "
+                          "the controller state before it is unknown")
+    gaps = np.flatnonzero(np.diff(cycles["seq"].astype(np.int64)) != 1)
+    if len(gaps):
+        cycles = cycles[: gaps[0] + 1]
+        result.notes.append(f"cycle {int(cycles['seq'][-1]) + 1} is missing from the recording: replay stops there")
+
+    state = controller.initial_state()
+    q, dq = np.zeros(n), np.zeros(n)
+    tau_cmd = np.zeros(n)
+    parts = {bus: (np.zeros(len(ix)), np.zeros(len(ix))) for bus, (ix, _) in by_bus.items()}
+    names = list(cfg.joint_names)
+    # start-up traffic (NMT, SDO, the enable sequence's RPDO1s) carries cycle 0 too; the loop
+    # stamps tx frames with time.time_ns() and starts its pacer after start-up, so a tx frame
+    # stamped before cycle 0's clock base is start-up (realtime: base = stamp(0) - one period)
+    clock = meta.get("clock", "lockstep")
+    startup_before = int(cycles["stamp_ns"][0]) - (int(dt * 1e9) // 2 if clock == "realtime" else 0) if len(cycles) else 0
+    lo = 0
+    for row in cycles:
+        k = int(row["seq"])
+        hi = int(np.searchsorted(frame_cycles, k, side="right"))
+        commands: dict[int, bytes] = {}  # joint index -> first cyclic command frame of the cycle
+        fed = False
+        for fr in frames[lo:hi]:
+            entry = by_bus.get(int(fr["bus"]))
+            flags = int(fr["flags"])
+            if entry is None or flags & _IGNORED_FLAGS:
+                continue
+            ix, side = entry
+            data = bytes(fr["data"][: int(fr["dlc"])])
+            can_id = int(fr["can_id"])
+            if not fr["tx"]:
+                side.on_rx(can_id, data)  # after this cycle's commands there are none (next cycle's)
+                continue
+            j = side.command_joint(can_id)
+            if j is None or not side.is_command(data) or (k == 0 and int(fr["stamp_ns"]) < startup_before):
+                continue
+            if not fed:  # the loop reads feedback before it sends: freeze it at the first command
+                _gather(sides, parts, q, dq)
+                fed = True
+            commands.setdefault(int(ix[j]), data)
+        if not fed:
+            _gather(sides, parts, q, dq)
+        lo = hi
+
+        diverged = _compare(result, k, names, "q", row["q"], q) | _compare(result, k, names, "dq", row["dq"], dq)
+        ref = Reference(q=np.array(row["q_d"]), dq=np.array(row["dq_d"]), ddq=np.array(row["ddq_d"]))
+        reason = supervisor.check_feedback(q, dq, int(row["missing"]))
+        tau_ctrl, state = controller.step(state, Measurement(q.copy(), dq.copy()), ref, dt)
+        supervisor.limit_torque(tau_ctrl, tau_cmd)
+        stopping = reason is not StopReason.NONE or supervisor.reason is not StopReason.NONE
+        if int(row["flags"]) & FLAG_STOPPING and not stopping:
+            stopping = True  # drive fault / bus-off: decided from drive status (module doc)
+        if stopping:
+            tau_cmd[:] = 0.0
+        diverged |= _compare(result, k, names, "tau_ctrl", row["tau_ctrl"], np.asarray(tau_ctrl, dtype=float))
+        diverged |= _compare(result, k, names, "tau_cmd", row["tau_cmd"], tau_cmd)
+        for bus, ix, side in sides:
+            for local, i in enumerate(ix):
+                expected = side.encode(local, float(row["tau_cmd"][i]))
+                got = commands.get(int(i))
+                if got != expected:
+                    diverged = True
+                    if result.first_divergence is None:
+                        result.first_divergence = Divergence(k, names[i], "command_frame",
+                                                             None if got is None else got.hex(), expected.hex())
+        result.cycles_compared += 1
+        if diverged:
+            result.divergent_cycles += 1
+            result.identical = False
+    return result
+
+
+def _gather(sides: list, parts: dict, q: np.ndarray, dq: np.ndarray) -> None:
+    for bus, ix, side in sides:
+        pq, pdq = parts[bus]
+        side.feedback(pq, pdq)
+        q[ix] = pq
+        dq[ix] = pdq
+
+
+def _compare(result: ReplayResult, cycle: int, names: list[str], name: str, recorded: np.ndarray,
+             replayed: np.ndarray) -> bool:
+    """Bitwise compare; note the first divergence. True if any joint differs."""
+    recorded = np.ascontiguousarray(recorded, dtype=np.float64)
+    rec_bits = recorded.view(np.uint64)
+    rep = np.ascontiguousarray(replayed, dtype=np.float64)
+    same = (rec_bits == rep.view(np.uint64)) | (np.isnan(recorded) & np.isnan(rep))
+    if same.all():
+        return False
+    if result.first_divergence is None:
+        j = int(np.argmin(same))
+        result.first_divergence = Divergence(cycle, names[j], name, _jsonable(recorded[j]), _jsonable(rep[j]))
+    return True
