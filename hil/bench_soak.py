@@ -50,6 +50,8 @@ class SoakOptions:
     json_path: str | None = None
     sample_s: float = DEFAULT_SAMPLE_S
     warmup_s: float | None = None  # None: min(60 s, a fifth of the run)
+    priority: int = 0  # > 0: hub, plant and controller under SCHED_FIFO at this priority (chrt)
+    clock: str = "realtime"  # lockstep: as fast as the plant answers (memory and sequences, no timing)
 
 
 def read_rss_kb(pid: int) -> int | None:
@@ -133,6 +135,18 @@ def check_sequences(path: str | os.PathLike[str]) -> dict[str, Any]:
             "frame_seq_backwards": frame_backwards, "error": error}
 
 
+def _child(name: str, module: str, args: list[str], log_path: str, priority: int) -> Any:
+    """A Child like Child.python, optionally under `chrt -f priority` (the whole process tree:
+    on a shared machine the other users' load is what makes a realtime soak fail)."""
+    from hil.procs import Child
+
+    if priority <= 0:
+        return Child.python(name, module, args, log_path=log_path)
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return Child(name, ["chrt", "-f", str(priority), sys.executable, "-m", module, *args], log_path=log_path, env=env)
+
+
 class _Sampler:
     """RSS of named pids every sample_s until stopped (a thread; waits on an Event, never sleeps)."""
 
@@ -162,6 +176,8 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
     from hil.service import run_dir
 
     say = log or (lambda m: print(m, file=sys.stderr))
+    if opts.clock not in ("realtime", "lockstep"):
+        raise SoakError(f"clock must be realtime or lockstep, got {opts.clock!r}")
     if not opts.duration_s > 0:
         raise SoakError(f"--duration must be > 0 s, got {opts.duration_s}")
     warmup = opts.warmup_s if opts.warmup_s is not None else min(DEFAULT_WARMUP_S, opts.duration_s / 5.0)
@@ -176,33 +192,34 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
         for b in cfg.buses:
             if b.interface == "hilbus" and b.channel == "auto":
                 path = str(sockets / f"{b.name}.sock")
-                args = ["--socket", path, "--bitrate", str(b.bitrate), "--timing", "realtime",
+                args = ["--socket", path, "--bitrate", str(b.bitrate),
+                        "--timing", "virtual" if opts.clock == "lockstep" else "realtime",
                         "--stats-json", str(out / f"hub-{b.name}.json")]
                 if b.fd:
                     args += ["--fd", "--data-bitrate", str(b.data_bitrate)]
-                hub = Child.python(f"hub {b.name}", "virtual_bus.hub", args, log_path=str(logs / f"hub-{b.name}.log"))
+                hub = _child(f"hub {b.name}", "virtual_bus.hub", args, str(logs / f"hub-{b.name}.log"), opts.priority)
                 children.append(hub)
                 hub.wait_line("READY", HUB_READY_TIMEOUT_S)
                 pids[f"hub-{b.name}"] = hub.proc.pid
                 overrides[b.name] = ("hilbus", path)
         bus_args = [a for name, (i, c) in overrides.items() for a in ("--bus", f"{name}={i}:{c}")]
-        plant = Child.python("plant", "hil.cli", ["plant", "--config", cfg.path, "--clock", "realtime",
-                                                  "--stats-json", str(out / "plant.json"), *bus_args],
-                             log_path=str(logs / "plant.log"))
+        plant = _child("plant", "hil.cli", ["plant", "--config", cfg.path, "--clock", opts.clock,
+                                            "--stats-json", str(out / "plant.json"), *bus_args],
+                       str(logs / "plant.log"), opts.priority)
         children.append(plant)
         plant.wait_line("READY", PLANT_READY_TIMEOUT_S)
         pids["plant"] = plant.proc.pid
         listen = choose_zenoh_listen(cfg, None, lambda m: say(f"warning: {m}"))
-        run_args = ["run", "--config", cfg.path, "--clock", "realtime", "--duration", str(opts.duration_s),
+        run_args = ["run", "--config", cfg.path, "--clock", opts.clock, "--duration", str(opts.duration_s),
                     "--out", str(out), "--summary-json", str(out / "controller.json"), "--progress", *bus_args]
         if listen:
             run_args += ["--zenoh-listen", listen]
-        ctrl = Child.python("controller", "hil.cli", run_args, log_path=str(logs / "controller.log"))
+        ctrl = _child("controller", "hil.cli", run_args, str(logs / "controller.log"), opts.priority)
         children.append(ctrl)
         pids = {"controller": ctrl.proc.pid, **pids}
         sampler = _Sampler(pids, opts.sample_s)
         sampler.thread.start()
-        say(f"soak: {opts.duration_s:g} s realtime, controller pid {ctrl.proc.pid}, recording in {out}")
+        say(f"soak: {opts.duration_s:g} s {opts.clock}, controller pid {ctrl.proc.pid}, recording in {out}")
         code = ctrl.stream_lines(lambda line: None)  # PROGRESS lines: read so the pipe never fills
         sampler.stop.set()
         sampler.thread.join(timeout=5.0)
@@ -227,6 +244,10 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
     report = {
         "duration_s": opts.duration_s,
         "config": cfg.path,
+        "rate_hz": rate,
+        "clock": opts.clock,
+        "wall_s": sampler.samples["controller"][-1][0] if sampler.samples["controller"] else None,
+        "priority": opts.priority,
         "recording": recording,
         "exit_code": code,
         "stop_reason": summary.get("stop_reason"),
@@ -254,7 +275,8 @@ def format_report(r: dict[str, Any]) -> str:
     c = r["memory"].get("controller", {})
     s = r["sequences"]
     lines = [
-        f"soak   {r['duration_s']:g} s · {r['cycles']}/{r['cycles_expected']} cycles · missed {r['missed']} · "
+        f"soak   {r['duration_s']:g} s · {r['cycles']}/{r['cycles_expected']} cycles · stop {r['stop_reason']} · "
+        f"missed {r['missed']} · "
         f"missing frames {r['missing_frames']} · late p99 {r['late_us_p99']:.0f} µs, max {r['late_us_max']:.0f} µs",
         f"memory controller RSS {c.get('rss_mb_start', float('nan')):.1f} -> {c.get('rss_mb_end', float('nan')):.1f} MB; "
         f"after {c.get('warmup_s', 0):g} s warm-up: {c.get('growth_mb', float('nan')):+.2f} MB "
@@ -270,7 +292,8 @@ def cmd_soak(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     report = run_soak(cfg, SoakOptions(duration_s=args.duration, out_dir=args.out, json_path=args.json,
-                                       sample_s=args.sample_s, warmup_s=args.warmup_s))
+                                       sample_s=args.sample_s, warmup_s=args.warmup_s, priority=args.priority,
+                                       clock=args.clock))
     print(format_report(report))
     return 0 if report["ok"] else 1
 
@@ -285,6 +308,11 @@ def register_bench(bench_subparsers: Any) -> None:
     p.add_argument("--sample-s", type=float, default=DEFAULT_SAMPLE_S, help="RSS sampling period (default %(default)s s)")
     p.add_argument("--warmup-s", type=float, default=None,
                    help="leave the first seconds out of the growth numbers (default: min(60, duration/5))")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime (default): the HIL as deployed; lockstep: as fast as possible, memory and "
+                        "sequences only (--duration is then simulated seconds)")
+    p.add_argument("--priority", type=int, default=0,
+                   help="run hub, plant and controller under SCHED_FIFO at this priority (chrt -f; 0 = off)")
     p.set_defaults(func=cmd_soak)
 
 
