@@ -1,0 +1,94 @@
+"""`hil bench`: the commands run and write the keys users and CI read. No timing is asserted:
+benchmarks measure, they do not pass or fail on a shared machine's speed."""
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from hil.bench_bus import bus_limit, cycle_frames, sustains
+from hil.bench_common import config_variant, dump_toml, histogram_percentiles
+from hil.cli import main
+from hil.config import load_config
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+
+
+def test_config_variant_changes_only_what_was_asked(tmp_path: Path) -> None:
+    path = config_variant(CONFIGS / "arm3dof.toml", tmp_path, name="v", rate_hz=500.0, telemetry=False,
+                          recording=False, bus={"fd": True})
+    cfg, orig = load_config(path), load_config(CONFIGS / "arm3dof.toml")
+    assert cfg.controller.rate_hz == 500.0
+    assert not cfg.telemetry.enabled and not cfg.recording.enabled
+    assert all(b.fd for b in cfg.buses)
+    assert cfg.joints == orig.joints
+    assert cfg.scenario.plant_urdf == orig.scenario.plant_urdf  # relative paths were resolved
+
+
+def test_dump_toml_round_trips() -> None:
+    data = {"a": 1, "b": [1.5, 2.0], "t": {"s": "x\"y", "ok": True, "n": {"k": 3}}, "arr": [{"i": 1}, {"i": 2}]}
+    assert tomllib.loads(dump_toml(data)) == data
+
+
+def test_histogram_percentiles() -> None:
+    hist = {1: 900, 10: 90, 100: 9, 1000: 1}
+    p = histogram_percentiles(hist, max_us=1000.0)
+    assert (p["p50"], p["p99"], p["p999"], p["max"]) == (1.0, 10.0, 100.0, 1000.0)
+    assert histogram_percentiles({}, max_us=0.0)["p99"] == 0.0
+
+
+def test_bus_limits_match_the_frame_arithmetic() -> None:
+    # FIELD_NOTES §5: MIT 3 x (8 B cmd 111 bits + 6 B reply 95 bits) = 618 bits -> 1618 Hz at 1 Mbit/s
+    mit = bus_limit(load_config(CONFIGS / "arm3dof_mit.toml"))["can0"]
+    assert mit["bits_per_cycle"] == 618
+    assert mit["limit_hz"] == pytest.approx(1e6 / 618)
+    # CiA 402: SYNC 47 + 3 RPDO(4 B) 79 + 3 TPDO1(8 B) 111 + 0.3 TPDO2(4 B) 79 bits
+    cia = bus_limit(load_config(CONFIGS / "arm3dof.toml"))["can0"]
+    assert cia["bits_per_cycle"] == pytest.approx(47 + 3 * 79 + 3 * 111 + 0.3 * 79)
+    fd = bus_limit(load_config(CONFIGS / "arm3dof_mit_fd.toml"))["can0"]
+    assert fd["limit_hz"] > 2 * mit["limit_hz"]  # the data phase at 5 Mbit/s
+    assert all(f["fd"] for f in fd["frames"])
+    two = bus_limit(load_config(CONFIGS / "arm6dof_2bus.toml"))
+    assert set(two) == {"can0", "can1"} and two["can0"] == two["can1"] == cia
+
+
+def test_cycle_frames_only_for_the_bus_joints() -> None:
+    cfg = load_config(CONFIGS / "arm3dof_2bus.toml")
+    assert [f.per_cycle for f in cycle_frames(cfg, "can0")] == [1, 1, 1, 0.1]
+    assert [f.per_cycle for f in cycle_frames(cfg, "can1")] == [1, 2, 2, 0.2]
+
+
+def test_sustains_needs_no_missing_frames_and_few_misses() -> None:
+    ok = {"exit_code": 0, "cycles": 10000, "miss_rate": 0.001, "missing_frames": 0}
+    assert sustains(ok)
+    assert not sustains(ok | {"missing_frames": 1})
+    assert not sustains(ok | {"miss_rate": 0.0011})
+    assert not sustains(ok | {"exit_code": 13})
+
+
+def test_bench_loop_writes_the_report(tmp_path: Path) -> None:
+    out = tmp_path / "loop.json"
+    code = main(["bench", "loop", "--duration", "1.5", "--repeat", "1", "--priority", "0",
+                 "--work-dir", str(tmp_path / "w"), "--json", str(out)])
+    assert code == 0
+    rep = json.loads(out.read_text())
+    assert {"p99_ratio_to_cyclictest", "miss_rate", "on", "off", "machine", "telemetry_recording_p99_cost"} <= set(rep)
+    assert rep["on"]["n_runs"] == rep["off"]["n_runs"] == 1
+    run = rep["runs"]["on"][0]
+    assert {"late_us", "missed", "compute_us", "io_us", "cyclictest"} <= set(run)
+    assert set(run["late_us"]) == {"p50", "p99", "p999", "max"}
+
+
+def test_bench_bus_writes_the_report(tmp_path: Path) -> None:
+    out = tmp_path / "bus.json"
+    code = main(["bench", "bus", "--case", "mit", "--steps", "0", "--duration", "1", "--no-two-bus", "--priority", "0",
+                 "--work-dir", str(tmp_path / "w"), "--json", str(out)])
+    assert code == 0
+    rep = json.loads(out.read_text())
+    case = rep["cases"]["mit"]
+    assert {"achieved_hz", "limit_hz", "achieved_over_limit", "trials"} <= set(case)
+    assert case["trials"] and all("sustained" in t for t in case["trials"])
+    assert 0.0 <= case["achieved_over_limit"] <= 1.0
