@@ -253,7 +253,7 @@ def decode_control(buf: bytes | bytearray | memoryview) -> dict:
         raise WireDecodeError(f"control: {len(raw)}-byte datagram is not a HILc control message")
     try:
         obj = json.loads(raw[len(CONTROL_MAGIC):])
-    except ValueError as err:
+    except (ValueError, RecursionError) as err:  # RecursionError: nesting deeper than json's limit
         raise WireDecodeError(f"control: payload is not JSON ({err})") from err
     if not isinstance(obj, dict) or not isinstance(obj.get("op"), str):
         raise WireDecodeError("control: payload is not a JSON object with a string 'op'")
