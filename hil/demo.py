@@ -162,6 +162,10 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             summary = killed_summary(cfg, out)
         else:
             summary = json.loads(summary_path.read_text())
+        if summary["loop"]["cycles"] == 0:
+            last = [line for line in ctrl.stderr_text().strip().splitlines() if line.startswith("hil run:")]
+            raise DemoError(f"the controller stopped before its first cycle (exit {code}): "
+                            f"{last[-1] if last else _tail(ctrl)} (logs: {logs})")
         result = demo_result(cfg, opts, out, summary)
         result["exit_code"] = code
         result["faults"] = list(opts.faults)
@@ -256,8 +260,8 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
     if opts.duration_s < steady_after + 0.5:
         steady_after = opts.duration_s / 2
     metrics: dict[str, Any] = {}
-    if recording and Path(recording).exists():
-        rec = read_recording(recording)
+    rec = read_recording(recording) if recording and Path(recording).exists() else None
+    if rec is not None and rec.cycles.size >= 2:
         c = rec.cycles
         metrics = compute_metrics(c["t"], c["e"], c["tau_cmd"], c["k"], steady_after_s=steady_after)
         for i, name in enumerate(cfg.joint_names):

@@ -77,6 +77,7 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
                 "faults_fired": [{"at_s": f.at_s, "joint": cfg.joint_names[f.index], "code": f.code}
                                  for f in emulator.fired],
                 "braked": [bool(b) for b in emulator.braked],
+                "brake_latency_s": {cfg.joint_names[i]: lat for i, lat in emulator.brake_log},
                 "q": plant.q.tolist(), "dq": plant.dq.tolist(),
             }, indent=2))
         return 0

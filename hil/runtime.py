@@ -23,6 +23,11 @@ from hil.supervisor import FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, 
 #: Frames one cycle can carry before the collector counts the rest as overflow
 #: (3 joints CiA 402 = 1 SYNC + 3 RPDO + 3 TPDO1 + 0.3 TPDO2; a babbling node adds more).
 MAX_FRAMES_PER_CYCLE = 256
+#: lockstep: how long to wait for feedback that was already missing in the previous cycle
+LOCKSTEP_RETRY_WAIT_S = 0.02
+#: realtime: how long after sending SYNC the loop waits for feedback, as a share of the period
+#: (3 CiA 402 TPDO1 take ≥ 380 µs of wire time after a SYNC at 1 Mbit/s)
+COLLECT_WINDOW = 0.7
 
 
 class FrameCollector:
@@ -124,6 +129,8 @@ class LoopResult:
     interrupted: bool = False
     frames_overflow: int = 0
     torque_limited_cycles: int = 0
+    skipped_cycles: int = 0  # deadlines skipped after a stall (counted in missed_deadlines too)
+    slots: int = 0  # schedule slots covered (cycles + skipped)
     elapsed_s: float = 0.0
 
 
@@ -190,19 +197,42 @@ class ControlLoop:
         self.frames.sink = self.sink
         self.frames.flush()  # start-up traffic (NMT, SDO, enable sequence) is recorded too
         self.pacer.start()
-        k = 0
+        k = 0  # schedule slot: deadline k is base + k * period
+        seq = 0  # cycles actually run (contiguous in the recording)
+        prev_k = -1
+        missing_before = 0
         progress_every = max(1, int(0.1 / dt))
+        next_progress = progress_every
         while not self.stop_requested and (n_cycles is None or k < n_cycles):
             late = self.pacer.wait(k)
+            if not self.lockstep and late >= period_ns:
+                # woke a whole period (or more) late: those deadlines are gone. Running them
+                # back to back would leave no time for the drives to answer; skip to the current
+                # slot, count the skipped ones as missed and keep the schedule.
+                skipped = late // period_ns
+                k += skipped
+                late -= skipped * period_ns
+                res.missed_deadlines += skipped
+                res.skipped_cycles += skipped
+                if n_cycles is not None and k >= n_cycles:
+                    break
             t_io0 = time.monotonic_ns()
             self.frames.reset(k)
             for bus in self.buses:
                 bus.begin_cycle()
-            io_deadline = time.monotonic() + (self.collect_timeout_s if self.lockstep
-                                               else max(0.0, 0.6 * dt - late / 1e9))
+            # lockstep waits for the plant (determinism), but not again and again for a frame
+            # that did not come last cycle: a dead drive must not stall the loop
+            if self.lockstep:
+                io_deadline = time.monotonic() + (self.collect_timeout_s if not missing_before else LOCKSTEP_RETRY_WAIT_S)
+            else:
+                # the replies need their wire time after the SYNC went out, wherever in the period
+                # that was: a late cycle overruns (counted; the next deadline is then skipped)
+                # rather than running on feedback it did not wait for
+                io_deadline = t_io0 / 1e9 + COLLECT_WINDOW * dt
             missing = 0
             for bus in self.buses:
                 missing += bus.collect(io_deadline)
+            missing_before = missing
             self._gather()
             self._check_drives()
             t_c0 = time.monotonic_ns()
@@ -216,7 +246,9 @@ class ControlLoop:
                     ref = blend(ref, self.q_start, t, self.soft_start_s)
                     soft = FLAG_SOFT_START
             reason = self.supervisor.check_feedback(self.q, self.dq, missing)
-            tau_ctrl, state = self.controller.step(state, Measurement(self.q.copy(), self.dq.copy()), ref, dt)
+            # the controller gets the time that really passed since its last step (ros2_control #1574)
+            step_dt = dt if prev_k < 0 else (k - prev_k) * dt
+            tau_ctrl, state = self.controller.step(state, Measurement(self.q.copy(), self.dq.copy()), ref, step_dt)
             flags = self.supervisor.limit_torque(tau_ctrl, self.tau_cmd) | soft
             if flags & FLAG_TORQUE_LIMITED and self.supervisor.torque_limited_cycles == 1:
                 limited = [n for n, a, b in zip(self.supervisor.joint_names, tau_ctrl, self.tau_cmd) if a != b]
@@ -231,7 +263,7 @@ class ControlLoop:
             compute_ns = t_c1 - t_c0
             io_ns = (t_c0 - t_io0) + (t_end - t_c1)
             overrun = (not self.lockstep) and (t_end > self.pacer.deadline_ns(k) + period_ns)
-            rec["seq"] = k
+            rec["seq"] = seq
             rec["stamp_ns"] = self.pacer.stamp_ns(k)
             rec["t"] = t
             rec["late_ns"] = late
@@ -259,12 +291,16 @@ class ControlLoop:
             res.io.add(io_ns)
             res.missing_frames += missing
             res.missed_deadlines += int(overrun or late > period_ns)
+            prev_k = k
             k += 1
-            if self.progress is not None and k % progress_every == 0:
+            seq += 1
+            if self.progress is not None and k >= next_progress:
                 self.progress(k, n_cycles or 0)
+                next_progress = (k // progress_every + 1) * progress_every
             if self.supervisor.reason is not StopReason.NONE:
                 break
-        res.cycles = k
+        res.cycles = seq
+        res.slots = k
         res.stop_reason = self.supervisor.reason
         res.stop_detail = self.supervisor.detail
         res.interrupted = self.stop_requested

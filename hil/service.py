@@ -203,6 +203,7 @@ def loop_summary(cfg: HilConfig, opts: RunOptions, res: LoopResult, frames: Fram
             "io_us_p50": res.io.percentile_us(50),
             "io_us_p99": res.io.percentile_us(99),
             "missed": res.missed_deadlines,
+            "skipped": res.skipped_cycles,
             "missing_frames": res.missing_frames,
         },
         "bus": {

@@ -103,13 +103,30 @@ class Emulator:
         self._brake_q = plant.q
         self._faults = sorted(faults, key=lambda f: f.at_s)
         self.fired: list[DriveFaultEvent] = []
+        #: (joint index, seconds from the last frame received to the brake engaging): how fast
+        #: the drives' own watchdogs stop the arm when the controller goes silent
+        self.brake_log: list[tuple[int, float]] = []
+        self._last_rx = time.monotonic()
         sync_buses = [eb for eb in self.buses if _uses_sync(eb)]
         #: the bus whose SYNC marks the cycle; None when no bus uses SYNC (MIT rounds do)
         self._primary: EmulatedBus | None = sync_buses[0] if sync_buses else None
+        #: realtime with one SYNC bus: integrate each period right after answering its SYNC
+        self._predict = clock == "realtime" and len(sync_buses) == 1
         self._publish_state()
 
     def stop(self) -> None:
         self._stop.set()
+
+    def device_time(self, wall: float) -> float:
+        """The clock the emulated drives run on (watchdogs, heartbeats).
+
+        realtime: the wall clock. lockstep: the wall clock until the arm's time starts, then
+        the arm's own time, so a lockstep run's watchdogs count sim time and trip the same way
+        however fast or slow the host is.
+        """
+        if self.clock == "realtime" or not self._released:
+            return wall
+        return self._t0 + self.plant.t
 
     @property
     def braked(self) -> np.ndarray:
@@ -135,6 +152,8 @@ class Emulator:
         engage = ~enabled & ~self._braked
         if engage.any():
             self._brake_q[engage] = self.plant.q[engage]
+            latency = time.monotonic() - self._last_rx
+            self.brake_log.extend((int(i), latency) for i in np.flatnonzero(engage))
         self._braked = ~enabled
 
     def _apply_brakes(self) -> None:
@@ -193,18 +212,26 @@ class Emulator:
 
     # -- frames ----------------------------------------------------------------------------
     def handle(self, eb: EmulatedBus, msg: can.Message, now: float) -> None:
+        """One received frame; `now` is the wall clock (monotonic)."""
         self.stats.frames += 1
+        self._last_rx = now
         if eb.group.is_sync(msg):
             # with several SYNC buses, the first one's SYNC is the cycle boundary; the others
             # only make their drives sample the (already advanced) arm
             if eb is self._primary:
                 self._trigger(now)
-            eb.group.on_sync(now)
+            eb.group.on_sync(self.device_time(now))
+            if self._predict and self._released:
+                # answer first, integrate after: the torque just latched holds until the next
+                # SYNC, so the next period can be integrated now, while the controller computes
+                self._move(self.period_s)
             return
-        if self.clock == "realtime":
+        if self.clock == "realtime" and self._primary is None:
+            # MIT motors apply a command on receipt: the arm must be where it is now first.
+            # CiA 402 drives latch RPDOs until the next SYNC, so nothing moves here.
             self._advance_realtime(now)
             self._publish_state()
-        round_complete = eb.group.handle(msg, now)
+        round_complete = eb.group.handle(msg, self.device_time(now))
         if round_complete and self._primary is None:
             self._trigger(now)
 
@@ -214,8 +241,7 @@ class Emulator:
         if len(self.buses) == 1:
             eb = self.buses[0]
             while not self._stop.is_set():
-                now = time.monotonic()
-                timeout = max(0.0, min(0.05, next_poll - now)) if next_poll else 0.05
+                timeout = max(0.0, min(0.05, next_poll - self.device_time(time.monotonic()))) if next_poll else 0.05
                 try:
                     msg = eb.bus.recv(timeout)
                 except can.CanError as err:
@@ -223,17 +249,19 @@ class Emulator:
                 now = time.monotonic()
                 if msg is not None:
                     self.handle(eb, msg, now)
-                if now >= next_poll:
-                    next_poll = min(b.group.poll(now) for b in self.buses)
+                dev = self.device_time(now)
+                if dev >= next_poll:
+                    next_poll = min(b.group.poll(dev) for b in self.buses)
+                    self._idle(now)
             return self.stats
         inbox: queue.SimpleQueue[tuple[EmulatedBus, can.Message | Exception]] = queue.SimpleQueue()
         readers = [threading.Thread(target=self._reader, args=(eb, inbox), daemon=True) for eb in self.buses]
         for r in readers:
             r.start()
         while not self._stop.is_set():
-            now = time.monotonic()
+            dev = self.device_time(time.monotonic())
             try:
-                eb, item = inbox.get(timeout=max(0.0, min(0.05, next_poll - now)) if next_poll else 0.05)
+                eb, item = inbox.get(timeout=max(0.0, min(0.05, next_poll - dev)) if next_poll else 0.05)
             except queue.Empty:
                 item = None
             now = time.monotonic()
@@ -241,9 +269,19 @@ class Emulator:
                 raise EmulatorError(f"bus {eb.bus.channel_info}: {item}") from item
             if item is not None:
                 self.handle(eb, item, now)
-            if now >= next_poll:
-                next_poll = min(b.group.poll(now) for b in self.buses)
+            dev = self.device_time(now)
+            if dev >= next_poll:
+                next_poll = min(b.group.poll(dev) for b in self.buses)
+                self._idle(now)
         return self.stats
+
+    def _idle(self, now: float) -> None:
+        """After the drives' timers ran: a realtime arm keeps moving (or is braked) with no frames."""
+        if self.clock == "realtime":
+            self._advance_realtime(now)
+        else:
+            self._update_brakes()
+        self._publish_state()
 
     def _reader(self, eb: EmulatedBus, inbox: "queue.SimpleQueue[Any]") -> None:
         while not self._stop.is_set():

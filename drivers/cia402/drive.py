@@ -39,6 +39,8 @@ from drivers.errors import ConfigurationError, DriveError, DriveTimeoutError, Pr
 
 PDO_NOT_VALID = 0x80000000
 _KIND_TPDO1, _KIND_TPDO2, _KIND_EMCY, _KIND_HEARTBEAT, _KIND_SDO = range(5)
+#: tries per SDO request (canopen's MAX_RETRIES counts tries, not retries)
+SDO_ATTEMPTS = 3
 
 
 class _PumpedSdoClient(SdoClient):
@@ -76,6 +78,9 @@ class _HostNode(canopen.RemoteNode):
     def add_sdo(self, rx_cobid, tx_cobid):
         client = _PumpedSdoClient(rx_cobid, tx_cobid, self.object_dictionary, self._pump)
         client.RESPONSE_TIMEOUT = self._sdo_timeout
+        # a lost frame on a noisy bus must not fail commissioning: expedited requests are
+        # idempotent, so resend up to SDO_ATTEMPTS times before giving up
+        client.MAX_RETRIES = SDO_ATTEMPTS
         self.sdo_channels.append(client)
         if self.has_network():
             self.network.subscribe(client.tx_cobid, client.on_response)
@@ -100,8 +105,9 @@ class Cia402Bus:
     """CiA 402 CST drives on one CAN bus, run cyclically by the host loop (drivers.base.CyclicBus)."""
 
     #: Per-transition timeout of the enable sequence (canopen p402 uses the same values).
-    TIMEOUT_SWITCH_STATE_SINGLE = 0.4
-    TIMEOUT_RESET_FAULT = 0.4
+    # canopen p402 uses 0.4 s; a lost SDO answer on a noisy bus costs one sdo_timeout more
+    TIMEOUT_SWITCH_STATE_SINGLE = 1.0
+    TIMEOUT_RESET_FAULT = 1.0
 
     def __init__(
         self,
@@ -111,7 +117,7 @@ class Cia402Bus:
         name: str = "can0",
         eds_path: str | None = None,
         frame_sink: FrameSink | None = None,
-        sdo_timeout: float = 0.5,
+        sdo_timeout: float = 0.2,
         heartbeat_ms: int = 100,
         master_node_id: int = 127,
     ) -> None:

@@ -1,0 +1,142 @@
+"""Fault matrix: each injected fault ends in its documented safe outcome on the emulated arm.
+
+Real processes (hub, plant, controller), real recordings read back. Lockstep where the fault
+is about logic (deterministic and fast); realtime where it is about the drives' own watchdogs
+stopping the arm while the controller is frozen or dead.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.readback import read_recording
+from hil.supervisor import FLAG_TORQUE_LIMITED, StopReason
+from tests.conftest import CONFIGS, REPO
+
+#: the emulated CiA 402 drives' RPDO deadline (drivers/cia402 Cia402Joint.rpdo_watchdog_ms)
+RPDO_WATCHDOG_S = 0.1
+
+
+def demo(tmp_path: Path, duration: float, *faults: str, clock: str = "lockstep",
+         config: Path = CONFIGS / "arm3dof.toml") -> dict:
+    summary = tmp_path / "demo.json"
+    args = [sys.executable, "-m", "hil.cli", "demo", "--config", str(config), "--clock", clock,
+            "--duration", str(duration), "--out", str(tmp_path / "run"), "--json", str(summary),
+            "--zenoh-listen", "tcp/127.0.0.1:0"]
+    for f in faults:
+        args += ["--fault", f]
+    proc = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert summary.exists(), proc.stderr[-3000:]
+    result = json.loads(summary.read_text())
+    assert proc.returncode == result["exit_code"] or result["exit_code"] < 0, proc.stderr[-2000:]
+    return result
+
+
+def events(result: dict) -> list[tuple[int, str, str]]:
+    rec = read_recording(result["recording"])
+    return [(int(e["level"]), str(e["name"]), str(e["message"])) for e in rec.events]
+
+
+def assert_safe_stop(result: dict, reason: StopReason, words: str) -> None:
+    assert result["exit_code"] == int(reason), (result["stop_reason"], result["stop_detail"])
+    assert result["stop_reason"] == reason.name
+    assert words in result["stop_detail"]
+    rec = read_recording(result["recording"])
+    assert rec.complete  # finished on the fault path too
+    assert np.all(rec.cycles["tau_cmd"][-1] == 0.0)  # the last command was zero torque
+    assert any(reason.name in message for _, _, message in events(result)), events(result)
+    # the arm ends held by its brakes (drives disabled by the stop sequence or by their own fault)
+    assert result["plant"]["braked"] == [True, True, True]
+
+
+def test_drive_fault_stops_with_drive_fault_code(tmp_path: Path) -> None:
+    result = demo(tmp_path, 2.0, "drive_fault:joint2,1.0,0x2310")
+    assert_safe_stop(result, StopReason.DRIVE_FAULT, "joint2")
+    assert "0x2310" in result["stop_detail"]
+    assert result["plant"]["faults_fired"][0]["joint"] == "joint2"
+    assert 1.0 <= result["loop"]["cycles"] / 1000 < 1.2  # stopped right after the fault
+
+
+def test_heartbeat_loss_stops_on_lost_feedback(tmp_path: Path) -> None:
+    result = demo(tmp_path, 2.0, "heartbeat_loss:joint1,0.5")
+    assert_safe_stop(result, StopReason.FEEDBACK_LOST, "no feedback")
+    cycles = read_recording(result["recording"]).cycles
+    assert cycles["missing"][-1] >= 1
+
+
+def test_bus_off_detected_from_error_frames(tmp_path: Path) -> None:
+    result = demo(tmp_path, 2.0, "busoff:0.5")
+    assert result["exit_code"] == int(StopReason.BUS_ERROR), result["stop_detail"]
+    assert "bus-off" in result["stop_detail"]
+    rec = read_recording(result["recording"])
+    assert rec.complete
+    assert np.any(rec.frames["flags"] & 0x08)  # the error frame itself is recorded
+
+
+def test_random_frame_drops_are_counted_not_fatal(tmp_path: Path) -> None:
+    result = demo(tmp_path, 1.0, "drop:0.02", "seed:7")
+    assert result["exit_code"] == 0, result["stop_detail"]
+    assert result["loop"]["cycles"] == 1000
+    assert result["loop"]["missing_frames"] > 0
+
+
+def test_nan_in_the_controller_is_caught(tmp_path: Path) -> None:
+    result = demo(tmp_path, 1.5, "nan:0.5")
+    assert_safe_stop(result, StopReason.NON_FINITE, "non-finite")
+    cycles = read_recording(result["recording"]).cycles
+    assert np.isfinite(cycles["tau_cmd"]).all()  # never a NaN on the wire
+
+
+def test_joint_limit_reached_stops(tmp_path: Path) -> None:
+    result = demo(tmp_path, 3.0, "joint_limit:joint1,0.8")
+    assert_safe_stop(result, StopReason.POSITION_LIMIT, "joint1")
+    cycles = read_recording(result["recording"]).cycles
+    assert cycles["q"][-1][0] > 0.8 and cycles["q"][:-1, 0].max() <= 0.8 + 1e-9
+
+
+def test_torque_saturation_is_flagged_not_fatal(tmp_path: Path) -> None:
+    result = demo(tmp_path, 1.0, "saturate:joint2,2.0")
+    assert result["exit_code"] == 0
+    cycles = read_recording(result["recording"]).cycles
+    assert np.abs(cycles["tau_cmd"][:, 1]).max() <= 2.0
+    assert np.any(cycles["flags"] & FLAG_TORQUE_LIMITED)
+    assert any("saturated" in m for _, _, m in events(result))
+
+
+def test_unknown_fault_kind_is_one_clear_line(tmp_path: Path) -> None:
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--fault", "gremlins:1"], cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "unknown kind 'gremlins'" in proc.stderr
+
+
+@pytest.mark.parametrize("fault,expect", [("sigstop:1.0,0.6", "frozen"), ("kill:1.0", "killed")])
+def test_drive_watchdogs_stop_the_arm_when_the_controller_goes_silent(tmp_path: Path, fault: str, expect: str) -> None:
+    """Realtime: the drives' RPDO deadline trips, torque goes to zero and the brakes hold."""
+    result = demo(tmp_path, 2.5, fault, clock="realtime")
+    latency = result["plant"]["brake_latency_s"]
+    assert set(latency) == {"joint1", "joint2", "joint3"}, result["plant"]
+    # the watchdog's own deadline plus its polling granularity; this is the emulated drive's
+    # safety function, not a performance figure
+    assert all(RPDO_WATCHDOG_S <= v < RPDO_WATCHDOG_S + 0.15 for v in latency.values()), latency
+    assert result["plant"]["braked"] == [True, True, True]
+    rec = read_recording(result["recording"])
+    if expect == "frozen":
+        # it woke up, saw the drives' faults (EMCY 0x8250 RPDO timeout) and stopped
+        assert result["exit_code"] == int(StopReason.DRIVE_FAULT), result["stop_detail"]
+        assert rec.complete
+    else:
+        assert result["exit_code"] == -9
+        assert rec.cycles.size > 500  # the recording survives up to the last chunk
+        assert np.array_equal(rec.cycles["seq"], np.arange(rec.cycles.size))
+
+
+def test_plant_crash_is_lost_feedback(tmp_path: Path) -> None:
+    result = demo(tmp_path, 2.0, "plant_crash:0.5")
+    assert result["exit_code"] == int(StopReason.FEEDBACK_LOST), result["stop_detail"]
+    assert read_recording(result["recording"]).complete
