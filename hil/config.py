@@ -161,7 +161,7 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
     controller = ControllerConfig(
         name=ctrl_t.string("name", scenario.controller),
         rate_hz=ctrl_t.number("rate_hz", scenario.rate_hz, lo=1.0, hi=20000.0),
-        params={**scenario.controller_params, **dict(ctrl_t.raw("params", {}))},
+        params={**scenario.controller_params, **ctrl_t.table("params").data},
     )
     ctrl_t.finish()
 
@@ -203,7 +203,7 @@ def _bus(t: Table) -> BusConfig:
         bitrate=t.integer("bitrate", 1_000_000, lo=10_000, hi=1_000_000),
         fd=t.boolean("fd", False),
         data_bitrate=t.integer("data_bitrate", 5_000_000, lo=1_000_000, hi=8_000_000),
-        options=dict(t.raw("options", {})),
+        options=t.table("options").data,
     )
     t.finish()
     return cfg

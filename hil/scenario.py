@@ -148,7 +148,7 @@ def parse_scenario(data: dict[str, Any], path: str) -> Scenario:
 
     ctrl_t = root.table("controller")
     controller = ctrl_t.string("name", "ismc")
-    params = dict(ctrl_t.raw("params", {}))
+    params = ctrl_t.table("params").data
     ctrl_t.finish()
     root.finish()
     return Scenario(
