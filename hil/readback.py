@@ -15,6 +15,7 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+import zstandard
 from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -102,24 +103,30 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
                     metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, Footer):
                     complete = True
-        except (McapError, struct.error, ValueError, EOFError, zlib.error, MemoryError) as err:
-            # ValueError covers CRC mismatches and zstd errors on a torn chunk
+        except (McapError, struct.error, ValueError, EOFError, zlib.error, zstandard.ZstdError, MemoryError,
+                OverflowError) as err:
+            # ValueError covers CRC mismatches; ZstdError a chunk whose compressed bytes are corrupt;
+            # OverflowError a corrupt record length
             if not channels and not metadata:
                 raise RecordingError(f"{path}: not a readable MCAP file: {err}") from err
             error = f"{type(err).__name__}: {err}"
     info = metadata.get("hil.recording")
     if info is None:
         raise RecordingError(f"{path}: no 'hil.recording' metadata: not written by McapRecorder")
-    joint_names = json.loads(info["joint_names"])
-    bus_names = json.loads(info["bus_names"])
-    cycles, partial = _cycles(raw, len(joint_names))
-    return Recording(
-        path=path, complete=complete, robot=info["robot"], joint_names=joint_names,
-        bus_names=bus_names, cycles=cycles, frames=_frames(raw.get("/can/frames", []), bus_names),
-        events=_events(raw.get("/events", [])),
-        drives=[json.loads(m.data) for m in raw.get("/drives", [])],
-        metadata=metadata, message_counts={t: len(v) for t, v in raw.items()},
-        partial_cycles=partial, error=error)
+    # metadata records sit outside the CRC-checked chunks: a corrupt one is reported, not raised raw
+    try:
+        joint_names = json.loads(info["joint_names"])
+        bus_names = json.loads(info["bus_names"])
+        cycles, partial = _cycles(raw, len(joint_names))
+        return Recording(
+            path=path, complete=complete, robot=info["robot"], joint_names=joint_names,
+            bus_names=bus_names, cycles=cycles, frames=_frames(raw.get("/can/frames", []), bus_names),
+            events=_events(raw.get("/events", [])),
+            drives=[json.loads(m.data) for m in raw.get("/drives", [])],
+            metadata=metadata, message_counts={t: len(v) for t, v in raw.items()},
+            partial_cycles=partial, error=error)
+    except (KeyError, ValueError, TypeError, IndexError, AttributeError) as err:
+        raise RecordingError(f"{path}: corrupt hil recording: {type(err).__name__}: {err}") from err
 
 
 def _by_seq(messages: list[Message]) -> dict[int, dict]:
