@@ -259,7 +259,8 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None) -> Replay
                                              {k: rebuilt.get(k) for k in bad})
         result.notes.append(f"controller parameters differ from the recorded ones: {', '.join(bad)}")
     supervisor = make_supervisor(cfg)
-    dt = make_pacer(meta.get("clock", "lockstep"), 1.0 / rate).period_ns / 1e9  # the loop's dt, exactly
+    clock = meta.get("clock", "lockstep")
+    dt = make_pacer(clock, 1.0 / rate).period_ns / 1e9  # the loop's dt, exactly
 
     n = len(cfg.joints)
     groups = group_joints(cfg)
@@ -291,15 +292,20 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None) -> Replay
     tau_cmd = np.zeros(n)
     parts = {bus: (np.zeros(len(ix)), np.zeros(len(ix))) for bus, (ix, _) in by_bus.items()}
     names = list(cfg.joint_names)
-    # start-up traffic (NMT, SDO, the enable sequence's RPDO1s) carries cycle 0 too; the loop
+    # The loop tags frames with its schedule slot k (deadline base + k·period), which runs ahead
+    # of seq when deadlines lost to a stall are skipped; t = k·period exactly, so k is recovered.
+    period_ns = make_pacer(clock, 1.0 / rate).period_ns
+    slots = [int(round(float(t) * 1e9 / period_ns)) for t in cycles["t"]]
+    # start-up traffic (NMT, SDO, the enable sequence's RPDO1s) carries cycle tag 0 too; the loop
     # stamps tx frames with time.time_ns() and starts its pacer after start-up, so a tx frame
-    # stamped before cycle 0's clock base is start-up (realtime: base = stamp(0) - one period)
-    clock = meta.get("clock", "lockstep")
-    startup_before = int(cycles["stamp_ns"][0]) - (int(dt * 1e9) // 2 if clock == "realtime" else 0) if len(cycles) else 0
+    # stamped before slot 0's clock base is start-up (realtime: base = stamp(0) - one period)
+    base = int(cycles["stamp_ns"][0]) - slots[0] * period_ns if len(cycles) else 0
+    startup_before = base - (period_ns // 2 if clock == "realtime" else 0)
     lo = 0
-    for row in cycles:
+    prev_slot = -1
+    for row, slot in zip(cycles, slots):
         k = int(row["seq"])
-        hi = int(np.searchsorted(frame_cycles, k, side="right"))
+        hi = int(np.searchsorted(frame_cycles, slot, side="right"))
         commands: dict[int, bytes] = {}  # joint index -> first cyclic command frame of the cycle
         fed = False
         for fr in frames[lo:hi]:
@@ -314,7 +320,7 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None) -> Replay
                 side.on_rx(can_id, data)  # after this cycle's commands there are none (next cycle's)
                 continue
             j = side.command_joint(can_id)
-            if j is None or not side.is_command(data) or (k == 0 and int(fr["stamp_ns"]) < startup_before):
+            if j is None or not side.is_command(data) or int(fr["stamp_ns"]) < startup_before:
                 continue
             if not fed:  # the loop reads feedback before it sends: freeze it at the first command
                 _gather(sides, parts, q, dq)
@@ -327,7 +333,9 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None) -> Replay
         diverged = _compare(result, k, names, "q", row["q"], q) | _compare(result, k, names, "dq", row["dq"], dq)
         ref = Reference(q=np.array(row["q_d"]), dq=np.array(row["dq_d"]), ddq=np.array(row["ddq_d"]))
         reason = supervisor.check_feedback(q, dq, int(row["missing"]))
-        tau_ctrl, state = controller.step(state, Measurement(q.copy(), dq.copy()), ref, dt)
+        step_dt = dt if prev_slot < 0 else (slot - prev_slot) * dt  # the time that passed, as the loop does
+        prev_slot = slot
+        tau_ctrl, state = controller.step(state, Measurement(q.copy(), dq.copy()), ref, step_dt)
         supervisor.limit_torque(tau_ctrl, tau_cmd)
         stopping = reason is not StopReason.NONE or supervisor.reason is not StopReason.NONE
         if int(row["flags"]) & FLAG_STOPPING and not stopping:
