@@ -10,6 +10,7 @@ import os
 import shutil
 import signal
 import socket
+import subprocess
 import tempfile
 import threading
 from dataclasses import dataclass
@@ -25,6 +26,8 @@ from hil.service import run_dir
 
 HUB_READY_TIMEOUT_S = 20.0
 PLANT_READY_TIMEOUT_S = 60.0
+#: after a controller failure, how long the emulated arm keeps running (> the drives' watchdogs)
+WATCHDOG_GRACE_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,13 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             injector = ProcessFaultInjector(plan.process, controller=ctrl, plant=plant, console=console)
             code = ctrl.stream_lines(on_line)
             injector.cancel()
+        if code != 0:
+            # the arm outlives its controller: give the drives' own watchdogs time to act before
+            # the emulator is stopped, so the recording of the plant shows what they did
+            try:
+                plant.proc.wait(timeout=WATCHDOG_GRACE_S)
+            except subprocess.TimeoutExpired:
+                pass
         plant.stop()
         for c in children:
             c.stop()

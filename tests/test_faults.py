@@ -117,8 +117,15 @@ def test_unknown_fault_kind_is_one_clear_line(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("fault,expect", [("sigstop:1.0,0.6", "frozen"), ("kill:1.0", "killed")])
 def test_drive_watchdogs_stop_the_arm_when_the_controller_goes_silent(tmp_path: Path, fault: str, expect: str) -> None:
-    """Realtime: the drives' RPDO deadline trips, torque goes to zero and the brakes hold."""
-    result = demo(tmp_path, 2.5, fault, clock="realtime")
+    """Realtime: the drives' RPDO deadline trips, torque goes to zero and the brakes hold.
+
+    At 200 Hz, so that a loaded 2-core CI machine still runs the loop cleanly until the fault.
+    """
+    config = tmp_path / "robot.toml"
+    text = (CONFIGS / "arm3dof.toml").read_text().replace("rate_hz = 1000.0", "rate_hz = 200.0")
+    config.write_text(text.replace('scenario = "scenarios/arm3dof.toml"', f'scenario = "{CONFIGS}/scenarios/arm3dof.toml"'))
+    result = demo(tmp_path, 2.5, fault, clock="realtime", config=config)
+    assert result["plant"]["brake_log"][0][2] >= 0.99, "the brakes engaged before the fault"
     latency = result["plant"]["brake_latency_s"]
     assert set(latency) == {"joint1", "joint2", "joint3"}, result["plant"]
     # the watchdog's own deadline plus its polling granularity; this is the emulated drive's
@@ -132,7 +139,7 @@ def test_drive_watchdogs_stop_the_arm_when_the_controller_goes_silent(tmp_path: 
         assert rec.complete
     else:
         assert result["exit_code"] == -9
-        assert rec.cycles.size > 500  # the recording survives up to the last chunk
+        assert rec.cycles.size > 150  # the recording survives up to the last chunk (1 s at 200 Hz)
         assert np.array_equal(rec.cycles["seq"], np.arange(rec.cycles.size))
 
 

@@ -103,9 +103,9 @@ class Emulator:
         self._brake_q = plant.q
         self._faults = sorted(faults, key=lambda f: f.at_s)
         self.fired: list[DriveFaultEvent] = []
-        #: (joint index, seconds from the last frame received to the brake engaging): how fast
+        #: (joint index, seconds from the last frame received to the brake engaging, plant time): how fast
         #: the drives' own watchdogs stop the arm when the controller goes silent
-        self.brake_log: list[tuple[int, float]] = []
+        self.brake_log: list[tuple[int, float, float]] = []
         self._last_rx = time.monotonic()
         sync_buses = [eb for eb in self.buses if _uses_sync(eb)]
         #: the bus whose SYNC marks the cycle; None when no bus uses SYNC (MIT rounds do)
@@ -153,7 +153,7 @@ class Emulator:
         if engage.any():
             self._brake_q[engage] = self.plant.q[engage]
             latency = time.monotonic() - self._last_rx
-            self.brake_log.extend((int(i), latency) for i in np.flatnonzero(engage))
+            self.brake_log.extend((int(i), latency, self.plant.t) for i in np.flatnonzero(engage))
         self._braked = ~enabled
 
     def _apply_brakes(self) -> None:
