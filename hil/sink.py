@@ -6,15 +6,16 @@ one counter store: no lock, no wait, no buffer allocation) and, rarely, ``submit
 (``Event.wait`` with a timeout), takes everything available as contiguous batches and hands
 them to ``McapRecorder.write_cycles``, ``TelemetryPublisher.publish_cycles`` and (``--candump``)
 ``CandumpWriter.write_frames`` (hil.candump: python-can's .log/.asc/.blf writers), so the MCAP
-/can/frames channel and the CAN log hold the same frames in the same order.
+/can/frames channel and the CAN log hold the same frames in the same order; ``--foxglove``
+adds a live Foxglove WebSocket server (hil.foxglove_live: decimated cycles and every event).
 
 Modes:
 - ``"thread"``: the consumer is a (non-daemon, joined) thread of the loop's process; takes
   recorder/telemetry objects or specs. Simple, but a zstd chunk flush holds the GIL for ≈ 2 ms
   (FIELD_NOTES.md §8).
 - ``"process"``: the rings live in multiprocessing.shared_memory and a child interpreter
-  (``python -m hil.sink``) builds the recorder, telemetry and CAN log from picklable specs
-  (RecorderSpec, TelemetrySpec, CandumpSpec) and
+  (``python -m hil.sink``) builds the recorder, telemetry, CAN log and Foxglove server from
+  picklable specs (RecorderSpec, TelemetrySpec, CandumpSpec, FoxgloveSpec) and
   drains the rings: the loop's process never compresses or publishes. If the loop's process
   dies (even by kill -9) the child notices, drains what was handed over and finishes the
   recording cleanly.
@@ -42,6 +43,7 @@ import numpy as np
 
 from hil.candump import CandumpSpec
 from hil.errors import HilError, RecordingError
+from hil.foxglove_live import FoxgloveSpec
 from hil.record import FRAME_DTYPE, cycle_dtype
 from hil.ring import SpscRing
 from hil.telemetry import LogLevel, as_level
@@ -123,7 +125,7 @@ class TelemetrySpec:
         return publisher
 
 
-_SPECS = (RecorderSpec, TelemetrySpec, CandumpSpec)
+_SPECS = (RecorderSpec, TelemetrySpec, CandumpSpec, FoxgloveSpec)
 
 
 class _Block:
@@ -174,11 +176,12 @@ class _Block:
 class _Drainer:
     """Consumer side: move everything available from the rings into recorder and telemetry."""
 
-    def __init__(self, block: _Block, recorder, telemetry, candump=None) -> None:
+    def __init__(self, block: _Block, recorder, telemetry, candump=None, foxglove=None) -> None:
         self.block = block
         self.recorder = recorder
         self.telemetry = telemetry
         self.candump = candump
+        self.foxglove = foxglove
         self.errors: list[BaseException] = []
         self._empty_frames = np.zeros(0, dtype=FRAME_DTYPE)
         self._last_stamp = 0
@@ -215,6 +218,8 @@ class _Drainer:
                 self._call("telemetry", self.telemetry.publish_cycles, c)
             if self.candump is not None and len(f):
                 self._call("candump", self.candump.write_frames, f)
+            if self.foxglove is not None and len(c):
+                self._call("foxglove", self.foxglove.publish_cycles, c)
         b.cycles.advance(n_cycles)
         b.frames.advance(n_frames)
         b.stats[_S_CYCLES] += n_cycles
@@ -257,6 +262,8 @@ class _Drainer:
             self._call("recorder", self.recorder.write_event, level, name, message, stamp_ns)
         if self.telemetry is not None:
             self._call("telemetry", self.telemetry.publish_event, level, name, message, stamp_ns)
+        if self.foxglove is not None:
+            self._call("foxglove", self.foxglove.write_event, level, name, message, stamp_ns)
 
     def _report_losses(self) -> None:
         b = self.block
@@ -278,6 +285,8 @@ class _Drainer:
             self._call("recorder", self.recorder.finish, summary)
         if self.candump is not None:
             self._call("candump", self.candump.finish)
+        if self.foxglove is not None:
+            self._call("foxglove", self.foxglove.finish)
         if self.telemetry is not None:
             session = getattr(self.telemetry, "owned_session", None)
             self._call("telemetry", self.telemetry.close)
@@ -309,7 +318,7 @@ def _child_main() -> int:
     stdin = sys.stdin.buffer
     fd = stdin.fileno()
     (size,) = struct.unpack("<I", _read_exact(fd, 4))
-    shm_name, layout, recorder, telemetry, candump, period_s = pickle.loads(_read_exact(fd, size))
+    shm_name, layout, recorder, telemetry, candump, foxglove, period_s = pickle.loads(_read_exact(fd, size))
     shm = shared_memory.SharedMemory(name=shm_name)
     # the parent owns (and unlinks) the block: keep this process's tracker from unlinking it
     resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001 - no track=False before 3.13
@@ -320,6 +329,7 @@ def _child_main() -> int:
         drainer._call("recorder", lambda: setattr(drainer, "recorder", recorder.build() if recorder else None))
         drainer._call("telemetry", lambda: setattr(drainer, "telemetry", telemetry.build() if telemetry else None))
         drainer._call("candump", lambda: setattr(drainer, "candump", candump.build() if candump else None))
+        drainer._call("foxglove", lambda: setattr(drainer, "foxglove", foxglove.build() if foxglove else None))
         sys.stdout.write("ready\n")
         sys.stdout.flush()
         while True:
@@ -355,10 +365,11 @@ class RecordSink:
     :param recorder: a McapRecorder, a RecorderSpec, or None.
     :param telemetry: a TelemetryPublisher, a TelemetrySpec, or None.
     :param candump: a CandumpWriter, a CandumpSpec (``--candump PATH``), or None.
+    :param foxglove: a FoxgloveLive, a FoxgloveSpec (``--foxglove``), or None.
     :param mode: "thread" (objects or specs) or "process" (specs only).
     """
 
-    def __init__(self, n_joints: int, *, recorder=None, telemetry=None, candump=None,
+    def __init__(self, n_joints: int, *, recorder=None, telemetry=None, candump=None, foxglove=None,
                  cycle_capacity: int = DEFAULT_CYCLE_CAPACITY, frame_capacity: int = DEFAULT_FRAME_CAPACITY,
                  note_capacity: int = DEFAULT_NOTE_CAPACITY, period_s: float = DEFAULT_PERIOD_S,
                  mode: str = "thread", start: bool = True) -> None:
@@ -374,17 +385,18 @@ class RecordSink:
         if mode == "thread":
             self._shm = None
             self._block = _Block(*layout)
-            self._drainer = _Drainer(self._block, _build(recorder), _build(telemetry), _build(candump))
+            self._drainer = _Drainer(self._block, _build(recorder), _build(telemetry), _build(candump),
+                                    _build(foxglove))
             self._stop = threading.Event()
             self._thread = threading.Thread(target=self._run, name="hil-record-sink", daemon=False)
         else:
-            for consumer in (recorder, telemetry, candump):
+            for consumer in (recorder, telemetry, candump, foxglove):
                 if consumer is not None and not isinstance(consumer, _SPECS):
-                    raise HilError("RecordSink(mode='process') needs RecorderSpec/TelemetrySpec/CandumpSpec, "
+                    raise HilError("RecordSink(mode='process') needs RecorderSpec/TelemetrySpec/CandumpSpec/FoxgloveSpec, "
                                    f"not a live {type(consumer).__name__} (it cannot cross processes)")
             self._shm = shared_memory.SharedMemory(create=True, size=_Block.size(*layout))
             self._block = _Block(*layout, buffer=self._shm.buf)
-            self._setup = (self._shm.name, layout, recorder, telemetry, candump, period_s)
+            self._setup = (self._shm.name, layout, recorder, telemetry, candump, foxglove, period_s)
             self._process: subprocess.Popen | None = None
         self._cycles = self._block.cycles
         self._frames = self._block.frames
