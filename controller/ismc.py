@@ -50,7 +50,7 @@ class ISMCParams:
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen init)
         put("lam", vector("lambda", self.lam, gt=0.0))
-        put("K0", vector("K0", self.K0, ge=0.0))
+        put("K0", vector("K0", self.K0, gt=0.0))
         put("delta", vector("delta", self.delta, gt=0.0))
         put("K_max", vector("K_max", self.K_max, gt=0.0))
         if not np.all(self.K_max > self.K0):

@@ -55,7 +55,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     result = run_demo(cfg, DemoOptions(clock=args.clock, duration_s=args.duration, out_dir=args.out, json_path=args.json,
                                        bus_overrides=tuple(args.bus), faults=tuple(args.fault),
-                                       zenoh_listen=args.zenoh_listen, priority=args.priority, cpu=args.cpu),
+                                       zenoh_listen=args.zenoh_listen, priority=args.priority, cpu=args.cpu,
+                                       candump=args.candump),
                       console=console)
     print_summary(result, Console())
     return int(result.get("exit_code", 0))
@@ -73,7 +74,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     opts = RunOptions(clock=args.clock, duration_s=args.duration, out_dir=args.out, summary_json=args.summary_json,
                       zenoh_listen=(args.zenoh_listen,) if args.zenoh_listen else None,
                       progress=progress if args.progress else None, realtime_priority=args.priority, cpu=args.cpu,
-                      faults=tuple(args.fault))
+                      faults=tuple(args.fault), candump=args.candump)
     return run_service(cfg, opts)
 
 
@@ -105,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "controller nan:T joint_limit:JOINT,MAX saturate:JOINT,TAU; processes sigstop:T,S "
                         "kill:T plant_crash:T")
     p.add_argument("--zenoh-listen", help="telemetry endpoint (default: the config's, or a free loopback port if busy)")
+    p.add_argument("--candump", metavar="PATH", help="also write the bus traffic as .log (candump -L), .asc or .blf")
     p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority for the controller's loop (0 = off)")
     p.add_argument("--cpu", type=int, default=None, help="pin the controller's loop to this CPU")
     p.set_defaults(func=cmd_demo)
@@ -120,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     p.add_argument("--fault", action="append", default=[], metavar="KIND[:ARGS]",
                    help="controller fault: nan:T, joint_limit:JOINT,MAX, saturate:JOINT,TAU (repeatable)")
+    p.add_argument("--candump", metavar="PATH", help="also write the bus traffic as .log (candump -L), .asc or .blf")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("plant", help="the emulated arm and its drives alone")

@@ -158,10 +158,14 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
             raise root.error(f"joint[{i}].protocol", f"bus {j.bus} mixes protocols {sorted(protocols)}: use one protocol per bus")
 
     ctrl_t = root.table("controller")
+    name = ctrl_t.string("name", scenario.controller)
+    # the scenario's gains belong to the scenario's controller; another controller starts
+    # from its own defaults (plus what this file says)
+    inherited = scenario.controller_params if name == scenario.controller else {}
     controller = ControllerConfig(
-        name=ctrl_t.string("name", scenario.controller),
+        name=name,
         rate_hz=ctrl_t.number("rate_hz", scenario.rate_hz, lo=1.0, hi=20000.0),
-        params={**scenario.controller_params, **ctrl_t.table("params").data},
+        params={**inherited, **ctrl_t.table("params").data},
     )
     ctrl_t.finish()
 

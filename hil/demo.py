@@ -42,6 +42,7 @@ class DemoOptions:
     priority: int = 0  # SCHED_FIFO priority for the controller (`hil run --priority`), 0 = off
     cpu: int | None = None  # pin the controller to this CPU (`hil run --cpu`)
     on_cycle: Callable[[int], None] | None = None  # called with the cycle count at each PROGRESS line
+    candump: str | None = None  # also write the bus traffic as .log / .asc / .blf
 
 
 def port_free(host: str, port: int) -> bool:
@@ -133,6 +134,8 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             run_args += ["--zenoh-listen", listen]
         for f in plan.controller:
             run_args += ["--fault", f]
+        if opts.candump:
+            run_args += ["--candump", str(Path(opts.candump).resolve())]
         if opts.priority > 0:
             run_args += ["--priority", str(opts.priority)]
         if opts.cpu is not None:
@@ -284,7 +287,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
         hub_stats = out / f"hub-{b.name}.json"
         if hub_stats.exists():
             stats = json.loads(hub_stats.read_text())
-            if "load" in stats:
+            if "load" in stats and stats.get("timing") == "realtime":  # a virtual clock is always busy
                 hub_loads.append(stats["load"])
     return {
         "robot": cfg.robot,

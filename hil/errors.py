@@ -28,3 +28,13 @@ class SafetyStop(HilError):
     """The supervisor stopped the robot; the message says why."""
 
     exit_code = 3
+
+
+class StartFailed(HilError):
+    """The service could not start (bus, drives, recording): nothing was commanded.
+
+    Exit code 4 is the one a supervisor (systemd) may restart on; every other failure needs a
+    person to look first (configs/hil.service).
+    """
+
+    exit_code = 4

@@ -23,6 +23,7 @@ from hil.supervisor import FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, 
 #: Frames one cycle can carry before the collector counts the rest as overflow
 #: (3 joints CiA 402 = 1 SYNC + 3 RPDO + 3 TPDO1 + 0.3 TPDO2; a babbling node adds more).
 MAX_FRAMES_PER_CYCLE = 256
+EPOCH_2001_S = 978_307_200.0
 #: lockstep: how long to wait for feedback that was already missing in the previous cycle
 LOCKSTEP_RETRY_WAIT_S = 0.02
 #: realtime: how long after sending SYNC the loop waits for feedback, as a share of the period
@@ -49,9 +50,8 @@ class FrameBuffer:
         self.cycle = 0
         self.tx_total = 0
         self.rx_total = 0
-        self.bits_total = 0
-        self.bits_by_bus = np.zeros(256, dtype=np.int64)
-        self._bits: Callable[[Any], int] | None = None
+        self.busy_by_bus = np.zeros(256)  # seconds of wire time per bus index
+        self._wire_time: Callable[[Any, int], float] | None = None
         self.sink: Any = None  # when set, a full buffer is handed over instead of overflowing
 
     def flush(self) -> None:
@@ -61,18 +61,17 @@ class FrameBuffer:
                 self.overflow += self.count
             self.count = 0
 
-    def use_bit_counter(self, bits: Callable[[Any], int]) -> None:
-        self._bits = bits
+    def use_wire_time(self, wire_time: Callable[[Any, int], float]) -> None:
+        """Account each frame's time on its wire (bus load): wire_time(msg, bus_index) -> s."""
+        self._wire_time = wire_time
 
     def add(self, bus_index: int, msg: Any, tx: bool) -> None:
         if tx:
             self.tx_total += 1
         else:
             self.rx_total += 1
-        if self._bits is not None:
-            bits = self._bits(msg)
-            self.bits_total += bits
-            self.bits_by_bus[bus_index] += bits
+        if self._wire_time is not None:
+            self.busy_by_bus[bus_index] += self._wire_time(msg, bus_index)
         if self.count >= self.rows.size:
             if self.sink is None:
                 self.overflow += 1
@@ -80,7 +79,9 @@ class FrameBuffer:
             self.flush()
         row = self.rows[self.count]
         stamp = msg.timestamp
-        row["stamp_ns"] = int(stamp * 1e9) if stamp else time.time_ns()
+        # an epoch timestamp from the driver (SocketCAN's kernel stamp, the hub's realtime
+        # stamp) is the best; anything else (none, a virtual bus clock) gets the local time
+        row["stamp_ns"] = int(stamp * 1e9) if stamp > EPOCH_2001_S else time.time_ns()
         row["cycle"] = self.cycle
         row["bus"] = bus_index
         row["tx"] = tx

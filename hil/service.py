@@ -17,14 +17,14 @@ from controller.model import RobotModel
 from controller.registry import make_controller, params_dict
 from drivers.errors import DriveError
 from hil import keys
-from hil.buses import close_all, group_joints, host_cyclic_bus, open_bus
+from hil.buses import BusOpenError, close_all, group_joints, host_cyclic_bus, open_bus
 from hil.config import HilConfig
-from hil.errors import HilError
+from hil.errors import HilError, StartFailed
 from hil.pacing import make_pacer, prepare_realtime
 from hil.plant_main import scenario_reference
 from hil.runtime import ControlLoop, FrameBuffer, FrameCollector, JointMap, LoopResult
 from hil.supervisor import JointLimits, StopReason, Supervisor
-from virtual_bus.timing import frame_bits
+from virtual_bus.timing import frame_duration_s
 
 #: How long a lockstep cycle waits for the plant's frames before counting them missing.
 LOCKSTEP_COLLECT_TIMEOUT_S = 1.0
@@ -45,6 +45,7 @@ class RunOptions:
     cpu: int | None = None
     sink_mode: str = "process"
     faults: tuple[str, ...] = ()  # controller-side --fault specs: nan, joint_limit, saturate
+    candump: str | None = None  # also write the bus traffic as .log (candump -L), .asc or .blf
 
 
 def build_controller(cfg: HilConfig) -> Any:
@@ -110,15 +111,25 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                                   config_file=cfg.telemetry.zenoh_config or None)
     # the recorder and the Zenoh session live in a child process fed through shared memory:
     # a zstd chunk flush or a slow subscriber never stalls the loop (FIELD_NOTES §8)
-    sink = RecordSink(len(cfg.joints), recorder=recorder, telemetry=telemetry, mode=opts.sink_mode)
+    candump = None
+    if opts.candump:
+        from hil.candump import CandumpSpec
+
+        candump = CandumpSpec(path=str(Path(opts.candump).resolve()), bus_names=tuple(b.name for b in cfg.buses))
+    try:
+        sink = RecordSink(len(cfg.joints), recorder=recorder, telemetry=telemetry, candump=candump, mode=opts.sink_mode)
+    except HilError as err:
+        raise StartFailed(f"recording/telemetry could not start: {err}") from err
     frames = FrameBuffer()
-    frames.use_bit_counter(frame_bits)
+    rates = [(b.bitrate, b.data_bitrate if b.fd else None) for b in cfg.buses]
+    frames.use_wire_time(lambda msg, i: frame_duration_s(msg, rates[i][0], rates[i][1] if msg.is_fd else None))
     frames.sink = sink
     groups = group_joints(cfg)
     buses: list[Any] = []
     cyclic: list[Any] = []
     result = LoopResult()
     exit_code = 0
+    start_error: Exception | None = None
     started = False
     try:
         for g in groups:
@@ -155,10 +166,14 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
         elif result.interrupted:
             sink.submit_event("info", "stop", "stopped by signal", time.time_ns())
             exit_code = EXIT_INTERRUPTED
-    except DriveError as err:
-        exit_code = EXIT_START_FAILED if not started else int(StopReason.DRIVE_FAULT)
-        sink.submit_event("error", "drive", str(err), time.time_ns())
-        raise HilError(str(err)) from err
+    except (DriveError, BusOpenError) as err:
+        sink.submit_event("error", "drive" if isinstance(err, DriveError) else "bus", str(err), time.time_ns())
+        if started:  # a drive failed mid-run: the stop below zeroes and disables the rest
+            exit_code = int(StopReason.DRIVE_FAULT)
+            result.stop_detail = str(err)
+        else:
+            exit_code = EXIT_START_FAILED
+            start_error = err
     finally:
         for c in cyclic:
             try:
@@ -175,6 +190,8 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                                str(mcap_path) if recorder else None, exit_code)
         if opts.summary_json:
             Path(opts.summary_json).write_text(json.dumps(summary, indent=2))
+    if start_error is not None:
+        raise StartFailed(str(start_error)) from start_error
     return exit_code
 
 
@@ -184,7 +201,7 @@ def loop_summary(cfg: HilConfig, opts: RunOptions, res: LoopResult, frames: Fram
     run_time = max(res.cycles / rate, 1e-9)
     # load as the controller saw it: the bit time of every frame on each wire / run time
     # (start-up SDO traffic included, so short runs read slightly high)
-    loads = {b.name: float(frames.bits_by_bus[i]) / b.bitrate / run_time for i, b in enumerate(cfg.buses)}
+    loads = {b.name: float(frames.busy_by_bus[i]) / run_time for i, b in enumerate(cfg.buses)}
     return {
         "exit_code": exit_code,
         "stop_reason": res.stop_reason.name,
@@ -216,6 +233,7 @@ def loop_summary(cfg: HilConfig, opts: RunOptions, res: LoopResult, frames: Fram
         "drives": [{"joint": s.joint, "node_id": s.node_id, "state": s.state, "fault": s.fault,
                     "fault_text": s.fault_text} for s in statuses],
         "recording": recording,
+        "candump": opts.candump,
         "recording_stats": sink_stats,
         "telemetry": keys.prefix(cfg.robot) if cfg.telemetry.enabled else None,
     }
