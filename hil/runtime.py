@@ -24,6 +24,8 @@ from hil.supervisor import FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, 
 #: (3 joints CiA 402 = 1 SYNC + 3 RPDO + 3 TPDO1 + 0.3 TPDO2; a babbling node adds more).
 MAX_FRAMES_PER_CYCLE = 256
 EPOCH_2001_S = 978_307_200.0
+#: how often drive and bus status go to telemetry and the recording
+STATUS_PERIOD_S = 0.5
 #: lockstep: how long to wait for feedback that was already missing in the previous cycle
 LOCKSTEP_RETRY_WAIT_S = 0.02
 #: realtime: how long after sending SYNC the loop waits for feedback, as a share of the period
@@ -183,6 +185,24 @@ class ControlLoop:
                     self.supervisor.drive_fault(f"{status.joint} (node {status.node_id}): "
                                                 f"{status.fault_text or status.state}")
 
+    def _publish_status(self, k: int) -> None:
+        """Drive states and bus counters, a few times a second: slow data, off the fast path.
+
+        Sent periodically, not only on change, so a monitor that joins late sees them too.
+        """
+        stamp = self.pacer.stamp_ns(k)
+        for i, bus in enumerate(self.buses):
+            c = bus.counters
+            busy = float(self.frames.busy_by_bus[i]) if i < self.frames.busy_by_bus.size else 0.0
+            self.sink.submit_bus_status(bus.name, {
+                "frames_tx": c.frames_tx, "frames_rx": c.frames_rx, "missing": c.missing,
+                "malformed": c.malformed, "unknown": c.unknown, "error_frames": c.error_frames,
+                "bus_off": c.bus_off, "busy_s": busy}, stamp)
+            for st in bus.statuses():
+                self.sink.submit_drive_status(st.joint, {
+                    "node_id": st.node_id, "lifecycle": st.lifecycle.name, "state": st.state,
+                    "fault": st.fault, "fault_text": st.fault_text, "error_code": st.last_error_code}, stamp)
+
     def _send(self, tau: np.ndarray) -> None:
         for bus, (_, _, _, ix) in zip(self.buses, self._parts):
             bus.send_torques(tau[ix])
@@ -204,6 +224,8 @@ class ControlLoop:
         missing_before = 0
         progress_every = max(1, int(0.1 / dt))
         next_progress = progress_every
+        status_every = max(1, int(STATUS_PERIOD_S / dt))
+        next_status = 0
         while not self.stop_requested and (n_cycles is None or k < n_cycles):
             late = self.pacer.wait(k)
             if not self.lockstep and late >= period_ns:
@@ -295,6 +317,9 @@ class ControlLoop:
             prev_k = k
             k += 1
             seq += 1
+            if k >= next_status:
+                self._publish_status(k)
+                next_status = k + status_every
             if self.progress is not None and k >= next_progress:
                 self.progress(k, n_cycles or 0)
                 next_progress = (k // progress_every + 1) * progress_every
