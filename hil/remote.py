@@ -170,7 +170,11 @@ class RemoteControl:
             self._check_gains_settable(controller)
             handlers[Verb.GAIN] = self._on_gain
         limits = CommandLimits(joint_names=tuple(joint_names), gains=dict(config.gains))
-        started = start_commands(config.settings(), robot, handlers, limits, record=record)
+        try:
+            started = start_commands(config.settings(), robot, handlers, limits, record=record)
+        except zenoh.ZError as err:
+            raise ConfigError(config.source, "commands.listen",
+                              f"cannot open the command session on {list(config.listen)}: {err}") from err
         if started is None:
             raise ConfigError(config.source, "commands.enabled", "is false: no RemoteControl to build")
         self.session: zenoh.Session = started[0]

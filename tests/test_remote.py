@@ -257,3 +257,15 @@ def test_wrapped_controller_cannot_take_remote_gains(tmp_path, model):
         with pytest.raises(CommandRejected, match="no reply"):
             send_command(client, "arm", "gain", {"gains": {"K0": 1}}, timeout=0.5)
         assert remote.server.accepted == 0
+
+
+def test_busy_command_endpoint_is_a_config_error_naming_it(tmp_path, model):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        endpoint = f"tcp/127.0.0.1:{busy.getsockname()[1]}"
+        cfg = CommandsConfig(enabled=True, listen=(endpoint,), credentials_file=str(_creds(tmp_path)), source="arm.toml")
+        with pytest.raises(ConfigError, match=rf"arm.toml: commands.listen: cannot open the command session on \['{endpoint}'\]"):
+            RemoteControl.start(cfg, "arm", JOINTS, controller=make_controller("ismc_plus", model, DT))
