@@ -21,7 +21,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from hil.replay import replay
 
     try:
-        result = replay(args.recording, config=args.config)
+        result = replay(args.recording, config=args.config, faults=tuple(args.fault))
     except (HilError, ControllerError, DriveError) as err:
         print(f"hil replay: error: {err}", file=sys.stderr)
         return EXIT_ERROR
@@ -46,4 +46,6 @@ def register(subparsers: Any) -> None:
     p.add_argument("recording", help="run.mcap written by hil run / hil demo")
     p.add_argument("--json", help="write {identical, cycles_compared, first_divergence, ...} here")
     p.add_argument("--config", help="service config to rebuild from (default: the one the recording names)")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND[:ARGS]",
+                   help="a controller-side fault the run had (nan:T, joint_limit:J,MAX, saturate:J,TAU); repeatable")
     p.set_defaults(func=cmd_replay)

@@ -225,8 +225,11 @@ def _build_controller(cfg: Any, name: str, params: dict[str, Any], rate_hz: floa
     return make_controller(name, model, 1.0 / rate_hz, overrides)
 
 
-def replay(path: str | os.PathLike[str], *, config: str | None = None) -> ReplayResult:
+def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: tuple[str, ...] = ()) -> ReplayResult:
     """Replay a recording written by the HIL loop; see the module doc for what is compared.
+
+    faults: the controller-side --fault specs the run had (nan, joint_limit, saturate), applied
+    as hil run applies them; a recording that lists them in its metadata ("faults") uses those.
 
     :raises ReplayError: missing metadata, config gone, joints that do not match.
     :raises RecordingError: the file is not a readable hil recording.
@@ -250,15 +253,24 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None) -> Replay
     params = json.loads(meta.get("params", "{}"))
     result = ReplayResult(identical=True, cycles_compared=0, first_divergence=None, recording=path,
                           config=str(cfg.path), controller=name, complete_recording=rec.complete)
+    from hil.faults import NanAfter, controller_faults, plan_faults
+
+    recorded_faults = tuple(json.loads(meta["faults"])) if "faults" in meta else ()
+    specs = recorded_faults or tuple(faults)
+    injected = controller_faults(plan_faults(specs, cfg.joint_names).controller, cfg.joint_names)
+    if specs:
+        result.notes.append(f"controller faults applied: {', '.join(specs)}")
     controller = _build_controller(cfg, name, params, rate)
     rebuilt = params_dict(controller)
+    if injected.nan_from_s is not None:
+        controller = NanAfter(controller, injected.nan_from_s)
     if rebuilt != params:
         bad = sorted(k for k in set(rebuilt) | set(params) if rebuilt.get(k) != params.get(k))
         result.identical = False
         result.first_divergence = Divergence(-1, "", "params", {k: params.get(k) for k in bad},
                                              {k: rebuilt.get(k) for k in bad})
         result.notes.append(f"controller parameters differ from the recorded ones: {', '.join(bad)}")
-    supervisor = make_supervisor(cfg)
+    supervisor = make_supervisor(cfg, injected)
     clock = meta.get("clock", "lockstep")
     dt = make_pacer(clock, 1.0 / rate).period_ns / 1e9  # the loop's dt, exactly
 
@@ -287,6 +299,8 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None) -> Replay
         cycles = cycles[: gaps[0] + 1]
         result.notes.append(f"cycle {int(cycles['seq'][-1]) + 1} is missing from the recording: replay stops there")
 
+    if not len(cycles):
+        raise ReplayError(f"{path}: no complete cycle in the recording: nothing to replay")
     state = controller.initial_state()
     q, dq = np.zeros(n), np.zeros(n)
     tau_cmd = np.zeros(n)

@@ -15,6 +15,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from hil.readback import read_recording
 from hil.replay import replay
 from tests.conftest import CONFIGS, REPO
 
@@ -165,6 +166,18 @@ def test_mit_demo_replays_bit_identical(mit_run: Path, tmp_path: Path) -> None:
     rewrite(mit_run, copy, nudge_torque("tau_cmd", 123, 0))
     first = replay(copy).first_divergence
     assert (first.cycle, first.joint, first.field) == (123, "joint1", "tau_cmd")
+
+
+def test_controller_faults_are_applied_as_hil_run_applies_them(cia402_run: Path) -> None:
+    """A run without faults replayed as if it had `--fault saturate:joint2,5`: the first cycle
+    whose joint2 torque exceeds 5 N·m diverges on tau_cmd (the limit), not on tau_ctrl."""
+    rec = read_recording(cia402_run).cycles
+    first_over = int(np.argmax(np.abs(rec["tau_ctrl"][:, 1]) > 5.0))
+    assert abs(rec["tau_ctrl"][first_over, 1]) > 5.0
+    result = replay(cia402_run, faults=("saturate:joint2,5",))
+    d = result.first_divergence
+    assert (d.cycle, d.joint, d.field) == (first_over, "joint2", "tau_cmd")
+    assert abs(d.replayed) == 5.0
 
 
 def test_a_config_that_is_gone_is_one_clear_error_and_config_overrides(cia402_run: Path, tmp_path: Path) -> None:
