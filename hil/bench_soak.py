@@ -171,7 +171,7 @@ class _Sampler:
 
 def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
     """Run hub(s) + plant + controller in realtime for opts.duration_s; the report as a dict."""
-    from hil.demo import HUB_READY_TIMEOUT_S, PLANT_READY_TIMEOUT_S, choose_zenoh_listen
+    from hil.demo import HUB_READY_TIMEOUT_S, PLANT_READY_TIMEOUT_S
     from hil.procs import Child
     from hil.service import run_dir
 
@@ -209,7 +209,9 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
         children.append(plant)
         plant.wait_line("READY", PLANT_READY_TIMEOUT_S)
         pids["plant"] = plant.proc.pid
-        listen = choose_zenoh_listen(cfg, None, lambda m: say(f"warning: {m}"))
+        # telemetry stays on (the soak runs the whole service), on a port the OS picks: a fixed
+        # one races with other runs on a shared machine
+        listen = "tcp/127.0.0.1:0" if cfg.telemetry.enabled and not cfg.telemetry.zenoh_config else None
         run_args = ["run", "--config", cfg.path, "--clock", opts.clock, "--duration", str(opts.duration_s),
                     "--out", str(out), "--summary-json", str(out / "controller.json"), "--progress", *bus_args]
         if listen:
