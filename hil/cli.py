@@ -74,7 +74,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     opts = RunOptions(clock=args.clock, duration_s=args.duration, out_dir=args.out, summary_json=args.summary_json,
                       zenoh_listen=(args.zenoh_listen,) if args.zenoh_listen else None,
                       progress=progress if args.progress else None, realtime_priority=args.priority, cpu=args.cpu,
-                      faults=tuple(args.fault), candump=args.candump)
+                      faults=tuple(args.fault), candump=args.candump, foxglove=args.foxglove,
+                      foxglove_port=args.foxglove_port)
     return run_service(cfg, opts)
 
 
@@ -123,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], metavar="KIND[:ARGS]",
                    help="controller fault: nan:T, joint_limit:JOINT,MAX, saturate:JOINT,TAU (repeatable)")
     p.add_argument("--candump", metavar="PATH", help="also write the bus traffic as .log (candump -L), .asc or .blf")
+    p.add_argument("--foxglove", action="store_true", help="live Foxglove WebSocket server on 127.0.0.1 (docs/foxglove.md)")
+    p.add_argument("--foxglove-port", type=int, default=8765, metavar="N")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("plant", help="the emulated arm and its drives alone")

@@ -90,6 +90,7 @@ class HilConfig:
     telemetry: TelemetryConfig
     recording: RecordingConfig
     safety: SafetyConfig
+    commands: Any = None  # hil.remote.CommandsConfig: remote commands, off by default
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -194,9 +195,13 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
         soft_start_s=saf_t.number("soft_start_s", 0.0, lo=0.0, hi=60.0),
     )
     saf_t.finish()
+    from hil.remote import parse_commands_table
+
+    commands = parse_commands_table(root.table("commands"))
     root.finish()
     return HilConfig(path=path, robot=robot, scenario=scenario, buses=buses, joints=joints,
-                     controller=controller, telemetry=telemetry, recording=recording, safety=safety)
+                     controller=controller, telemetry=telemetry, recording=recording, safety=safety,
+                     commands=commands)
 
 
 def _bus(t: Table) -> BusConfig:

@@ -141,7 +141,8 @@ class ControlLoop:
     def __init__(self, *, buses: Sequence[Any], joint_map: JointMap, controller: Any, reference: Callable[[float], Reference],
                  supervisor: Supervisor, pacer: Pacer, sink: Any, frames: FrameBuffer, n_joints: int,
                  collect_timeout_s: float, lockstep: bool,
-                 progress: Callable[[int, int], None] | None = None, soft_start_s: float = 0.0) -> None:
+                 progress: Callable[[int, int], None] | None = None, soft_start_s: float = 0.0,
+                 remote: Any = None) -> None:
         self.buses = list(buses)
         self.map = joint_map
         self.controller = controller
@@ -155,6 +156,7 @@ class ControlLoop:
         self.lockstep = lockstep
         self.progress = progress
         self.soft_start_s = soft_start_s
+        self.remote = remote  # hil.remote.RemoteControl: authenticated commands, applied between cycles
         self.q_start: np.ndarray | None = None
         self.stop_requested = False
         # preallocated per-cycle buffers: nothing below allocates per cycle but numpy temporaries
@@ -309,6 +311,8 @@ class ControlLoop:
             rec["tau_cmd"] = self.tau_cmd
             self.sink.submit_cycle(rec)
             self.frames.flush()
+            if self.remote is not None:
+                self.remote.apply_pending(self, rec["stamp_ns"])
             res.late.add(late)
             res.compute.add(compute_ns)
             res.io.add(io_ns)

@@ -46,6 +46,13 @@ class RunOptions:
     sink_mode: str = "process"
     faults: tuple[str, ...] = ()  # controller-side --fault specs: nan, joint_limit, saturate
     candump: str | None = None  # also write the bus traffic as .log (candump -L), .asc or .blf
+    foxglove: bool = False  # live Foxglove WebSocket server (loopback)
+    foxglove_port: int = 8765
+    foxglove_host: str = "127.0.0.1"
+
+
+class _NotEnabled(Exception):
+    """A stop (or nothing) came instead of the remote enable the config waits for."""
 
 
 def build_controller(cfg: HilConfig) -> Any:
@@ -117,9 +124,26 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
 
         candump = CandumpSpec(path=str(Path(opts.candump).resolve()), bus_names=tuple(b.name for b in cfg.buses))
     try:
-        sink = RecordSink(len(cfg.joints), recorder=recorder, telemetry=telemetry, candump=candump, mode=opts.sink_mode)
+        foxglove = None
+        if opts.foxglove:
+            from hil.foxglove_live import FoxgloveSpec
+
+            foxglove = FoxgloveSpec(robot=cfg.robot, joint_names=cfg.joint_names, host=opts.foxglove_host,
+                                    port=opts.foxglove_port, decimation=cfg.telemetry.decimation)
+        sink = RecordSink(len(cfg.joints), recorder=recorder, telemetry=telemetry, candump=candump, foxglove=foxglove,
+                          mode=opts.sink_mode)
     except HilError as err:
         raise StartFailed(f"recording/telemetry could not start: {err}") from err
+    remote = None
+    if cfg.commands is not None and cfg.commands.enabled:
+        from hil.remote import RemoteControl
+
+        try:
+            remote = RemoteControl.start(cfg.commands, cfg.robot, cfg.joint_names, controller=controller,
+                                         overrides=cfg.controller.params, record=sink.submit_event)
+        except HilError as err:
+            sink.close(raise_errors=False)
+            raise StartFailed(f"remote commands could not start: {err}") from err
     frames = FrameBuffer()
     rates = [(b.bitrate, b.data_bitrate if b.fd else None) for b in cfg.buses]
     frames.use_wire_time(lambda msg, i: frame_duration_s(msg, rates[i][0], rates[i][1] if msg.is_fd else None))
@@ -138,6 +162,8 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
             cyclic.append(host_cyclic_bus(g, bus, FrameCollector(g.bus_index, frames)))
         sink.submit_event("info", "start", f"starting {len(cyclic)} bus(es), {len(cfg.joints)} joints, "
                    f"{cfg.controller.name} at {rate:g} Hz, clock {opts.clock}", time.time_ns())
+        if remote is not None and cfg.commands.wait_for_enable and not remote.wait_for_enable(None):
+            raise _NotEnabled()
         try:
             for c in cyclic:
                 c.start()
@@ -152,7 +178,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                            reference=reference, supervisor=make_supervisor(cfg, injected), pacer=make_pacer(opts.clock, 1.0 / rate),
                            sink=sink, frames=frames, n_joints=len(cfg.joints),
                            collect_timeout_s=LOCKSTEP_COLLECT_TIMEOUT_S, lockstep=opts.clock == "lockstep",
-                           progress=opts.progress, soft_start_s=cfg.safety.soft_start_s)
+                           progress=opts.progress, soft_start_s=cfg.safety.soft_start_s, remote=remote)
         previous = {sig: signal.signal(sig, lambda *_: loop.request_stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             result = loop.run(n_cycles)
@@ -164,8 +190,11 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                        time.time_ns())
             exit_code = int(result.stop_reason)
         elif result.interrupted:
-            sink.submit_event("info", "stop", "stopped by signal", time.time_ns())
+            why = f"stopped by remote command: {remote.stop_reason}" if remote and remote.stop_reason else "stopped by signal"
+            sink.submit_event("info", "stop", why, time.time_ns())
             exit_code = EXIT_INTERRUPTED
+    except _NotEnabled:
+        sink.submit_event("info", "start", "start aborted: no remote enable", time.time_ns())
     except (DriveError, BusOpenError) as err:
         sink.submit_event("error", "drive" if isinstance(err, DriveError) else "bus", str(err), time.time_ns())
         if started:  # a drive failed mid-run: the stop below zeroes and disables the rest
@@ -183,6 +212,8 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
         frames.flush()  # the stop sequence's frames
         statuses = [s for c in cyclic for s in c.statuses()]
         counters = {c.name: dataclasses.asdict(c.counters) for c in cyclic}
+        if remote is not None:
+            remote.close()  # before the sink: its last rpc events belong in the recording
         sink.submit_event("info", "finish", f"{result.cycles} cycles", time.time_ns())
         sink_stats = sink.close(raise_errors=False)._asdict()
         close_all(buses)
