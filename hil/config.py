@@ -5,14 +5,13 @@ read from the environment or from dot-files: the file is the whole truth.
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from hil.errors import ConfigError
 from hil.scenario import Scenario, load_scenario
-from hil.validate import Table
+from hil.validate import Table, read_toml
 
 PROTOCOLS = ("cia402", "mit")
 CLOCKS = ("realtime", "lockstep")
@@ -111,13 +110,7 @@ class HilConfig:
 
 def load_config(path: str | Path) -> HilConfig:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(str(path), "<file>", "does not exist") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(str(path), "<syntax>", str(err)) from None
-    return parse_config(data, str(path))
+    return parse_config(read_toml(path), str(path))
 
 
 def parse_config(data: dict[str, Any], path: str) -> HilConfig:

@@ -3,13 +3,12 @@ the disturbance, so anyone can rerun exactly what a result came from (ISMC.md, "
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from hil.errors import ConfigError
-from hil.validate import Table
+from hil.validate import Table, read_toml
 
 #: Where the shipped scenarios live; `hil sim arm3dof` finds configs/scenarios/arm3dof.toml.
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
@@ -80,13 +79,7 @@ def resolve_scenario_path(name_or_path: str) -> Path:
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
     path = resolve_scenario_path(str(name_or_path))
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(str(path), "<file>", "does not exist") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(str(path), "<syntax>", str(err)) from None
-    return parse_scenario(data, str(path))
+    return parse_scenario(read_toml(path), str(path))
 
 
 def parse_scenario(data: dict[str, Any], path: str) -> Scenario:

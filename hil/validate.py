@@ -6,6 +6,8 @@ unknown keys must be refused (a typo in a safety limit must not be silently igno
 from __future__ import annotations
 
 import math
+import tomllib
+from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 from hil.errors import ConfigError
@@ -118,3 +120,16 @@ def per_joint(values: Sequence[float] | float, n: int) -> list[float]:
     if isinstance(values, (int, float)):
         return [float(values)] * n
     return [float(v) for v in values]
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; a missing file or a syntax error is a ConfigError naming the file."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(str(path), "<file>", "does not exist") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(str(path), "<syntax>", str(err)) from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(str(path), "<file>", f"is not UTF-8 text: {err}") from None
