@@ -74,6 +74,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     opts = RunOptions(clock=args.clock, duration_s=args.duration, out_dir=args.out, summary_json=args.summary_json,
                       zenoh_listen=(args.zenoh_listen,) if args.zenoh_listen else None,
                       progress=progress if args.progress else None, realtime_priority=args.priority, cpu=args.cpu,
+                      lock_memory=args.mlock,
                       faults=tuple(args.fault), candump=args.candump, foxglove=args.foxglove,
                       foxglove_port=args.foxglove_port)
     return run_service(cfg, opts)
@@ -121,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", action="store_true", help="print PROGRESS lines (used by hil demo)")
     p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority for the loop (0 = off)")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    p.add_argument("--mlock", action="store_true", help="lock the process's memory (mlockall) before the loop")
     p.add_argument("--fault", action="append", default=[], metavar="KIND[:ARGS]",
                    help="controller fault: nan:T, joint_limit:JOINT,MAX, saturate:JOINT,TAU (repeatable)")
     p.add_argument("--candump", metavar="PATH", help="also write the bus traffic as .log (candump -L), .asc or .blf")

@@ -43,6 +43,7 @@ class RunOptions:
     progress: Callable[[int, int], None] | None = None
     realtime_priority: int = 0
     cpu: int | None = None
+    lock_memory: bool = False  # mlockall: no page fault on the hot path (needs CAP_IPC_LOCK / memlock limit)
     sink_mode: str = "process"
     faults: tuple[str, ...] = ()  # controller-side --fault specs: nan, joint_limit, saturate
     candump: str | None = None  # also write the bus traffic as .log (candump -L), .asc or .blf
@@ -171,7 +172,8 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
             sink.submit_event("error", "start", f"drive start-up failed: {err}", time.time_ns())
             raise
         started = True
-        warnings = prepare_realtime(priority=opts.realtime_priority, cpu=opts.cpu) if opts.clock == "realtime" else []
+        warnings = prepare_realtime(priority=opts.realtime_priority, cpu=opts.cpu, lock_memory=opts.lock_memory) \
+            if opts.clock == "realtime" else []
         for w in warnings:
             sink.submit_event("warning", "realtime", w, time.time_ns())
         loop = ControlLoop(buses=cyclic, joint_map=JointMap(tuple(g.indices for g in groups)), controller=controller,

@@ -134,3 +134,28 @@ def test_lockstep_is_deterministic(cia402_demo: dict, tmp_path: Path) -> None:
     b = read_recording(again["recording"]).cycles
     assert np.array_equal(a["tau_cmd"], b["tau_cmd"])
     assert np.array_equal(a["q"], b["q"])
+
+
+def test_mit_on_can_fd_end_to_end(tmp_path: Path) -> None:
+    result = run_demo(tmp_path, "--zenoh-listen", "tcp/127.0.0.1:0", config=CONFIGS / "arm3dof_mit_fd.toml")
+    assert result["loop"]["missing_frames"] == 0
+    rec = read_recording(result["recording"])
+    cyclic = rec.frames[rec.frames["cycle"] > 0]
+    assert np.all(cyclic["flags"] & 0x02)  # every cyclic frame is CAN FD
+    assert np.all(cyclic["flags"] & 0x04)  # with bit-rate switch
+    # FD's data phase at 5 Mbit/s: the same traffic loads the bus far less than classic CAN
+    assert result["bus"]["load"] < 0.4
+
+
+def test_candump_log_agrees_with_the_recording(tmp_path: Path) -> None:
+    import can
+
+    log = tmp_path / "traffic.log"
+    result = run_demo(tmp_path, "--zenoh-listen", "tcp/127.0.0.1:0", "--candump", str(log))
+    frames = read_recording(result["recording"]).frames
+    logged = list(can.LogReader(str(log)))
+    assert len(logged) == frames.size
+    for msg, row in zip(logged, frames):
+        assert msg.arbitration_id == row["can_id"]
+        assert bytes(msg.data) == bytes(row["data"][: row["dlc"]])
+        assert msg.is_rx == (row["tx"] == 0)
