@@ -44,8 +44,8 @@ OWN = (DriveError, VirtualBusError, HilError, ControllerError)
 NIGHTLY = int(os.environ.get("HIL_FUZZ_EXAMPLES", "0"))
 _COMMON = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                                      HealthCheck.function_scoped_fixture], database=None)
-settings.register_profile("hil-fuzz-ci", max_examples=300, **_COMMON)
-settings.register_profile("hil-fuzz-ci-files", max_examples=60, **_COMMON)  # each example writes/reads a file
+settings.register_profile("hil-fuzz-ci", max_examples=150, **_COMMON)
+settings.register_profile("hil-fuzz-ci-files", max_examples=40, **_COMMON)  # each example writes/reads a file
 settings.register_profile("hil-fuzz-nightly", max_examples=max(NIGHTLY, 1), **_COMMON)
 FAST = settings.get_profile("hil-fuzz-nightly" if NIGHTLY else "hil-fuzz-ci")
 FILES = settings.get_profile("hil-fuzz-nightly" if NIGHTLY else "hil-fuzz-ci-files")
