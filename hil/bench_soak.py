@@ -147,13 +147,46 @@ def _child(name: str, module: str, args: list[str], log_path: str, priority: int
     return Child(name, ["chrt", "-f", str(priority), sys.executable, "-m", module, *args], log_path=log_path, env=env)
 
 
-class _Sampler:
-    """RSS of named pids every sample_s until stopped (a thread; waits on an Event, never sleeps)."""
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace").strip()[:200]
+    except OSError:
+        return ""
 
-    def __init__(self, pids: dict[str, int], sample_s: float) -> None:
+
+def child_pids(pid: int) -> list[int]:
+    """Direct children of pid, from the ppid field of /proc/*/stat."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        fields = stat[stat.rfind(")") + 2:].split()  # after "pid (comm) ": state ppid ...
+        if len(fields) > 1 and fields[1] == str(pid):
+            out.append(int(entry))
+    return sorted(out)
+
+
+class _Sampler:
+    """RSS of named pids every sample_s until stopped (a thread; waits on an Event, never sleeps).
+
+    The controller's own children are found each sample: "record-sink" (the RecordSink consumer
+    process: MCAP writer and Zenoh session), "resource-tracker" (multiprocessing's), others as
+    "controller-child<N>".
+    """
+
+    def __init__(self, pids: dict[str, int], sample_s: float, *, children_of: str | None = "controller") -> None:
+        self.children_of = children_of
+        self._child_names: dict[int, str] = {}
         self.pids = pids
         self.sample_s = sample_s
         self.samples: dict[str, list[tuple[float, int]]] = {name: [] for name in pids}
+        self.commands: dict[str, str] = {name: _cmdline(pid) for name, pid in pids.items()}
         self.stop = threading.Event()
         self.t0 = time.monotonic()
         self.thread = threading.Thread(target=self._run, name="soak-rss", daemon=True)
@@ -161,7 +194,19 @@ class _Sampler:
     def _run(self) -> None:
         while True:
             now = time.monotonic() - self.t0
-            for name, pid in self.pids.items():
+            if self.children_of in self.pids:
+                for child in child_pids(self.pids[self.children_of]):
+                    if child not in self._child_names:
+                        cmd = _cmdline(child)
+                        name = ("record-sink" if "hil.sink" in cmd else "resource-tracker" if "resource_tracker" in cmd
+                                else f"{self.children_of}-child{len(self._child_names) + 1}")
+                        self._child_names[child] = name
+                        self.pids[name] = child
+                        self.samples[name] = []
+                        self.commands[name] = _cmdline(child)
+            for name, pid in list(self.pids.items()):
+                if not self.commands.get(name):
+                    self.commands[name] = _cmdline(pid)
                 rss = read_rss_kb(pid)
                 if rss is not None:
                     self.samples[name].append((now, rss))
@@ -263,6 +308,7 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
         "compute_us_p99": loop["compute_us_p99"],
         "recording_stats": summary.get("recording_stats"),
         "memory": memory,
+        "processes": dict(sampler.commands),
         "sequences": sequences,
         "contiguous": bool(sequences["contiguous"] and sequences["cycles"] == loop["cycles"]),
         "machine": {"cpus": os.cpu_count(), "loadavg_end": list(os.getloadavg())},
@@ -275,6 +321,7 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
 
 def format_report(r: dict[str, Any]) -> str:
     c = r["memory"].get("controller", {})
+    sink = r["memory"].get("record-sink", {})
     s = r["sequences"]
     lines = [
         f"soak   {r['duration_s']:g} s · {r['cycles']}/{r['cycles_expected']} cycles · stop {r['stop_reason']} · "
@@ -282,7 +329,8 @@ def format_report(r: dict[str, Any]) -> str:
         f"missing frames {r['missing_frames']} · late p99 {r['late_us_p99']:.0f} µs, max {r['late_us_max']:.0f} µs",
         f"memory controller RSS {c.get('rss_mb_start', float('nan')):.1f} -> {c.get('rss_mb_end', float('nan')):.1f} MB; "
         f"after {c.get('warmup_s', 0):g} s warm-up: {c.get('growth_mb', float('nan')):+.2f} MB "
-        f"({c.get('slope_mb_per_min', float('nan')):+.3f} MB/min fitted)",
+        f"({c.get('slope_mb_per_min', float('nan')):+.3f} MB/min fitted); its child (record sink) "
+        f"{sink.get('growth_mb', float('nan')):+.2f} MB ({sink.get('slope_mb_per_min', float('nan')):+.3f} MB/min)",
         f"record {s['cycles']} cycles, {s['frames']} frames, contiguous {s['contiguous']}, complete {s['complete']}"
         + (f", gaps {s['gaps']}" if any(s["gaps"].values()) else ""),
     ]
