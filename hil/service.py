@@ -165,13 +165,8 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                    f"{cfg.controller.name} at {rate:g} Hz, clock {opts.clock}", time.time_ns())
         if remote is not None and cfg.commands.wait_for_enable and not remote.wait_for_enable(None):
             raise _NotEnabled()
-        try:
-            for c in cyclic:
-                c.start()
-        except DriveError as err:
-            sink.submit_event("error", "start", f"drive start-up failed: {err}", time.time_ns())
-            raise
-        started = True
+        # everything slow (gc freeze, RT set-up, building the loop) happens before the drives are
+        # enabled: from their enable on, the drives' RPDO deadline runs and the loop must cycle
         warnings = prepare_realtime(priority=opts.realtime_priority, cpu=opts.cpu, lock_memory=opts.lock_memory) \
             if opts.clock == "realtime" else []
         for w in warnings:
@@ -181,6 +176,13 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                            sink=sink, frames=frames, n_joints=len(cfg.joints),
                            collect_timeout_s=LOCKSTEP_COLLECT_TIMEOUT_S, lockstep=opts.clock == "lockstep",
                            progress=opts.progress, soft_start_s=cfg.safety.soft_start_s, remote=remote)
+        try:
+            for c in cyclic:
+                c.start()
+        except DriveError as err:
+            sink.submit_event("error", "start", f"drive start-up failed: {err}", time.time_ns())
+            raise
+        started = True
         previous = {sig: signal.signal(sig, lambda *_: loop.request_stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             result = loop.run(n_cycles)

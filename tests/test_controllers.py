@@ -230,6 +230,8 @@ EXPECTED = {
     "ctpd": {"rms": [0.0187, 0.094], "tv": [44.7, 25.3], "settle": None},
     "sta": {"rms": [0.0026, 0.0023], "tv": [227.8, 122.6], "settle": 0.636},
     "plestan": {"rms": [0.0025, 0.0033], "tv": [56995.0, 25093.0], "settle": 0.641},
+    # registry defaults; its integrator carries joint 1 14 % past the initial error on the way in
+    "ismc_plus": {"rms": [0.00527, 0.00169], "tv": [42.6, 26.5], "settle": 0.784, "max_err": 1.14},
 }
 
 
@@ -237,8 +239,9 @@ EXPECTED = {
 def test_paper2dof_closed_loop_regression(name: str) -> None:
     m = run_paper2dof(name)
     assert tuple(m) == METRIC_KEYS
-    assert max(m["max_err"]) == pytest.approx(1.0, abs=0.05)  # the initial error
     expected = EXPECTED[name]
+    # the initial error, except for laws that overshoot it on the way in (recorded per law)
+    assert max(m["max_err"]) == pytest.approx(expected.get("max_err", 1.0), abs=0.05)
     if expected["rms"] is not None:
         np.testing.assert_allclose(m["rms_err_ss"], expected["rms"], rtol=0.25)
         np.testing.assert_allclose(m["tv_per_s"], expected["tv"], rtol=0.3)

@@ -100,10 +100,10 @@ def test_joint_limit_reached_stops(tmp_path: Path) -> None:
 
 
 def test_torque_saturation_is_flagged_not_fatal(tmp_path: Path) -> None:
-    result = demo(tmp_path, 1.0, "saturate:joint2,2.0")
+    result = demo(tmp_path, 1.0, "saturate:joint1,0.5")  # the yaw joint: no gravity to lose
     assert result["exit_code"] == 0
     cycles = read_recording(result["recording"]).cycles
-    assert np.abs(cycles["tau_cmd"][:, 1]).max() <= 2.0
+    assert np.abs(cycles["tau_cmd"][:, 0]).max() <= 0.5
     assert np.any(cycles["flags"] & FLAG_TORQUE_LIMITED)
     assert any("saturated" in m for _, _, m in events(result))
 
@@ -122,7 +122,9 @@ def test_drive_watchdogs_stop_the_arm_when_the_controller_goes_silent(tmp_path: 
     At 200 Hz, so that a loaded 2-core CI machine still runs the loop cleanly until the fault.
     """
     config = tmp_path / "robot.toml"
+    # the paper's ismc: ismc_plus's default gains are tuned for 1 kHz (docs/controllers.md)
     text = (CONFIGS / "arm3dof.toml").read_text().replace("rate_hz = 1000.0", "rate_hz = 200.0")
+    text = text.replace("[controller]", '[controller]\nname = "ismc"', 1)
     config.write_text(text.replace('scenario = "scenarios/arm3dof.toml"', f'scenario = "{CONFIGS}/scenarios/arm3dof.toml"'))
     result = demo(tmp_path, 2.5, fault, clock="realtime", config=config)
     assert result["plant"]["brake_log"][0][2] >= 0.99, "the brakes engaged before the fault"
