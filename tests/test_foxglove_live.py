@@ -230,8 +230,14 @@ def test_old_subprotocol_alone_is_refused_and_server_stops_with_the_sink():
         old = FoxgloveClient(port, protocols=("foxglove.websocket.v1",))
         assert not old.status_line.startswith("HTTP/1.1 101")
         old.sock.close()
-    with pytest.raises(ConnectionRefusedError):
-        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+    # the server's own shutdown is asynchronous: wait (bounded) for the port to refuse
+    deadline = time.monotonic() + 5.0
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        except ConnectionRefusedError:
+            break
+        assert time.monotonic() < deadline, f"port {port} still accepts connections after the sink closed"
 
 
 @pytest.mark.parametrize("mode", ["thread", "process"])
