@@ -28,6 +28,8 @@ EPOCH_2001_S = 978_307_200.0
 STATUS_PERIOD_S = 0.5
 #: lockstep: how long to wait for feedback that was already missing in the previous cycle
 LOCKSTEP_RETRY_WAIT_S = 0.02
+#: lockstep: the wait once a frame has been lost in this run (a lossy bus, an injected fault)
+LOCKSTEP_LOSSY_WAIT_S = 0.1
 #: realtime: how long after sending SYNC the loop waits for feedback, as a share of the period
 #: (3 CiA 402 TPDO1 take ≥ 380 µs of wire time after a SYNC at 1 Mbit/s)
 COLLECT_WINDOW = 0.7
@@ -224,6 +226,7 @@ class ControlLoop:
         seq = 0  # cycles actually run (contiguous in the recording)
         prev_k = -1
         missing_before = 0
+        lockstep_wait = self.collect_timeout_s
         progress_every = max(1, int(0.1 / dt))
         next_progress = progress_every
         status_every = max(1, int(STATUS_PERIOD_S / dt))
@@ -248,7 +251,9 @@ class ControlLoop:
             # lockstep waits for the plant (determinism), but not again and again for a frame
             # that did not come last cycle: a dead drive must not stall the loop
             if self.lockstep:
-                io_deadline = time.monotonic() + (self.collect_timeout_s if not missing_before else LOCKSTEP_RETRY_WAIT_S)
+                if missing_before:  # frames do get lost on this bus: stop waiting long for them
+                    lockstep_wait = min(lockstep_wait, LOCKSTEP_LOSSY_WAIT_S)
+                io_deadline = time.monotonic() + (lockstep_wait if not missing_before else LOCKSTEP_RETRY_WAIT_S)
             else:
                 # the replies need their wire time after the SYNC went out, wherever in the period
                 # that was: a late cycle overruns (counted; the next deadline is then skipped)

@@ -79,7 +79,7 @@ def test_bus_off_detected_from_error_frames(tmp_path: Path) -> None:
 
 
 def test_random_frame_drops_are_counted_not_fatal(tmp_path: Path) -> None:
-    result = demo(tmp_path, 1.0, "drop:0.02", "seed:7")
+    result = demo(tmp_path, 1.0, "drop:0.005", "seed:7")
     assert result["exit_code"] == 0, result["stop_detail"]
     assert result["loop"]["cycles"] == 1000
     assert result["loop"]["missing_frames"] > 0

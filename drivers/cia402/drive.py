@@ -106,8 +106,8 @@ class Cia402Bus:
 
     #: Per-transition timeout of the enable sequence (canopen p402 uses the same values).
     # canopen p402 uses 0.4 s; a lost SDO answer on a noisy bus costs one sdo_timeout more
-    TIMEOUT_SWITCH_STATE_SINGLE = 1.0
-    TIMEOUT_RESET_FAULT = 1.0
+    TIMEOUT_SWITCH_STATE_SINGLE = 2.0
+    TIMEOUT_RESET_FAULT = 2.0
 
     def __init__(
         self,
