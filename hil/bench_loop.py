@@ -84,7 +84,10 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
             f"missing frames {r['missing_frames']}; cyclictest {_fmt(ct) if 'p99' in ct else ct or '-'}; "
             f"p99 ratio {_num(r['p99_ratio_to_cyclictest'])}")
     on, off = _pool(runs["on"]), _pool(runs["off"])
-    cost = [ratio(a["late_us"]["p99"], b["late_us"]["p99"]) for a, b in zip(runs["on"], runs["off"])]
+    # a relative cost of two sub-microsecond p99s is noise: undefined then (the p99.9 still says)
+    cost = [ratio(a["late_us"]["p99"], b["late_us"]["p99"]) if max(a["late_us"]["p99"] or 0, b["late_us"]["p99"] or 0) >= 1
+            else None for a, b in zip(runs["on"], runs["off"])]
+    cost_tail = [ratio(a["late_us"]["p999"], b["late_us"]["p999"]) for a, b in zip(runs["on"], runs["off"])]
     report = {
         "bench": "loop", "machine": machine_info(), "rate_hz": rate_hz, "duration_s": duration_s,
         "repeat": repeat, "priority": priority, "cpu": cpu, "config": config,
@@ -92,6 +95,7 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
         "p99_ratio_to_cyclictest": on["p99_ratio_to_cyclictest"],
         "miss_rate": on["miss_rate"],
         "telemetry_recording_p99_cost": _median([c - 1.0 for c in cost if c is not None]),
+        "telemetry_recording_p999_cost": _median([c - 1.0 for c in cost_tail if c is not None]),
         "on": on, "off": off, "runs": runs,
         "targets": {
             "p99_ratio_to_cyclictest<=2": _le(on["p99_ratio_to_cyclictest"], 2.0),
