@@ -217,10 +217,11 @@ def histogram_percentiles(hist: Mapping[int, int], *, max_us: float) -> dict[str
 
 def run_hil(config_path: str, out_dir: str | Path, *, duration_s: float, clock: str = "realtime",
             priority: int = 0, cpu: int | None = None,
-            on_cycle: Callable[[int], None] | None = None, emulator_priority: int | None = None) -> dict[str, Any]:
+            on_cycle: Callable[[int], None] | None = None) -> dict[str, Any]:
     """One `hil demo` run, quietly; the demo result plus the controller's own loop summary.
 
-    emulator_priority: SCHED_FIFO for hub and plant (default: 10 below the loop's, 0 = leave them).
+    priority: the loop's SCHED_FIFO priority; the demo gives the hub and plant 10 less (the
+    emulated hardware must not wait for a CPU either).
     """
     from rich.console import Console
 
@@ -231,11 +232,8 @@ def run_hil(config_path: str, out_dir: str | Path, *, duration_s: float, clock: 
     out = Path(out_dir)
     opts = DemoOptions(clock=clock, duration_s=duration_s, out_dir=str(out), priority=priority, cpu=cpu,
                        on_cycle=on_cycle)
-    if emulator_priority is None:
-        emulator_priority = max(0, priority - 10) if priority > 0 else 0
-    with EmulatorPriority(emulator_priority) as emu:
-        result = run_demo(cfg, opts, console=Console(stderr=True, quiet=True))
-    result["emulator_priority"] = {"priority": emulator_priority, "threads": len(emu.set), "errors": emu.errors[:5]}
+    result = run_demo(cfg, opts, console=Console(stderr=True, quiet=True))
+    result["emulator_priority"] = {"priority": max(0, priority - 10)}
     summary_path = out / "controller.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     result["controller_summary"] = summary
@@ -272,77 +270,3 @@ def write_json(path: str | None, obj: Any) -> None:
         Path(path).write_text(json.dumps(obj, indent=2))
 
 
-# --- the emulated hardware gets real-time priority too ------------------------------------
-
-class EmulatorPriority:
-    """Give the hub and plant processes of a run SCHED_FIFO, as the hardware they stand for has.
-
-    On a shared machine a SCHED_OTHER hub or plant waits milliseconds for a CPU when other
-    work runs, and the loop sees missing frames that no real bus would cause. They stay
-    below the loop's priority. Set from outside (every thread of every matching descendant),
-    so the demo itself is unchanged.
-    """
-
-    MATCH = ("virtual_bus.hub", "hil.cli plant")
-
-    def __init__(self, priority: int, poll_s: float = 0.02) -> None:
-        self.priority = priority
-        self.poll_s = poll_s
-        self.set: dict[int, str] = {}
-        self.errors: list[str] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="emulator-priority", daemon=True)
-
-    def __enter__(self) -> "EmulatorPriority":
-        if self.priority > 0:
-            self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(1.0)
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.poll_s):
-            for pid, cmd in _descendants(os.getpid()):
-                if any(m in cmd for m in self.MATCH):
-                    self._apply(pid, cmd)
-
-    def _apply(self, pid: int, cmd: str) -> None:
-        try:
-            tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-        except OSError:
-            return
-        for tid in tids:
-            if tid in self.set:
-                continue
-            try:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self.priority))
-                self.set[tid] = cmd
-            except OSError as err:
-                self.errors.append(f"{pid}/{tid}: {err}")
-                self.set[tid] = "error"
-
-
-def _descendants(root: int) -> list[tuple[int, str]]:
-    parents: dict[int, int] = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-        except OSError:
-            continue
-        parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
-    found, frontier = [], {root}
-    while frontier:
-        nxt = {p for p, pp in parents.items() if pp in frontier}
-        for p in nxt:
-            try:
-                cmd = Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            except OSError:
-                continue
-            found.append((p, cmd))
-        frontier = nxt
-    return found

@@ -94,7 +94,7 @@ def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any) -> Any:
     if group.protocol == "cia402":
         from drivers.cia402.drive import Cia402Bus
 
-        return Cia402Bus(bus, cia402_joints(group), name=group.bus.name, frame_sink=frame_sink)
+        return Cia402Bus(bus, cia402_joints(group), name=group.bus.name, frame_sink=frame_sink, pipelined=True)
     from drivers.mit.drive import MitBus
 
     return MitBus(bus, mit_motors(group), name=group.bus.name, frame_sink=frame_sink, fd=group.bus.fd,

@@ -84,7 +84,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     from hil.plant_main import print_ready, run_plant
 
     return run_plant(_config(args), clock=args.clock, ready=print_ready, stats_json=args.stats_json,
-                     faults=tuple(args.fault))
+                     faults=tuple(args.fault), priority=args.priority)
 
 
 def cmd_bus(args: argparse.Namespace) -> int:
@@ -109,7 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "kill:T plant_crash:T")
     p.add_argument("--zenoh-listen", help="telemetry endpoint (default: the config's, or a free loopback port if busy)")
     p.add_argument("--candump", metavar="PATH", help="also write the bus traffic as .log (candump -L), .asc or .blf")
-    p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority for the controller's loop (0 = off)")
+    p.add_argument("--priority", type=int, default=None,
+                   help="SCHED_FIFO priority of the controller's loop, the hub and the plant get 10 less "
+                        "(default in realtime: 80 where permitted, else 0; 0 = off)")
     p.add_argument("--cpu", type=int, default=None, help="pin the controller's loop to this CPU")
     p.set_defaults(func=cmd_demo)
 
@@ -135,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-json", help="write emulator statistics here at exit")
     p.add_argument("--fault", action="append", default=[], metavar="KIND[:ARGS]",
                    help="drive fault: drive_fault:JOINT,T[,CODE] or heartbeat_loss:JOINT,T (repeatable)")
+    p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority of the emulator (0 = normal)")
     p.set_defaults(func=cmd_plant)
 
     p = sub.add_parser("bus", help="the userspace CAN hub alone (arguments as python -m virtual_bus.hub)")

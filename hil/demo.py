@@ -28,6 +28,8 @@ HUB_READY_TIMEOUT_S = 20.0
 PLANT_READY_TIMEOUT_S = 60.0
 #: after a controller failure, how long the emulated arm keeps running (> the drives' watchdogs)
 WATCHDOG_GRACE_S = 0.5
+#: SCHED_FIFO priority of the controller in a realtime demo where permitted (hub, plant: 70)
+DEFAULT_PRIORITY = 80
 
 
 @dataclass(frozen=True)
@@ -39,7 +41,7 @@ class DemoOptions:
     bus_overrides: tuple[str, ...] = ()  # "can0=socketcan:vcan0"
     faults: tuple[str, ...] = ()
     zenoh_listen: str | None = None
-    priority: int = 0  # SCHED_FIFO priority for the controller (`hil run --priority`), 0 = off
+    priority: int | None = None  # SCHED_FIFO of the controller (hub, plant: 10 less); None = auto, 0 = off
     cpu: int | None = None  # pin the controller to this CPU (`hil run --cpu`)
     on_cycle: Callable[[int], None] | None = None  # called with the cycle count at each PROGRESS line
     candump: str | None = None  # also write the bus traffic as .log / .asc / .blf
@@ -101,8 +103,13 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
         name, interface, channel = parse_bus_override(text)
         overrides[name or cfg.buses[0].name] = (interface, channel)
     from hil.faults import plan_faults
+    from hil.pacing import realtime_permitted
 
     plan = plan_faults(opts.faults, cfg.joint_names)
+    priority = opts.priority
+    if priority is None:  # a realtime HIL wants its emulated hardware never to wait for a CPU
+        priority = DEFAULT_PRIORITY if opts.clock == "realtime" and realtime_permitted() else 0
+    emulator_priority = max(0, priority - 10)
     bus_faults = list(plan.hub)
     try:
         for b in cfg.buses:
@@ -116,6 +123,8 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
                     args += ["--fd", "--data-bitrate", str(b.data_bitrate)]
                 for f in bus_faults:
                     args += ["--fault", f]
+                if emulator_priority:
+                    args += ["--priority", str(emulator_priority)]
                 hub = Child.python(f"hub {b.name}", "virtual_bus.hub", args, log_path=str(logs / f"hub-{b.name}.log"))
                 children.append(hub)
                 hub.wait_line("READY", HUB_READY_TIMEOUT_S)
@@ -123,7 +132,8 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
         bus_args = [a for name, (i, c) in overrides.items() for a in ("--bus", f"{name}={i}:{c}")]
         plant_faults = [a for f in plan.plant for a in ("--fault", f)]
         plant = Child.python("plant", "hil.cli", ["plant", "--config", cfg.path, "--clock", opts.clock,
-                                                  "--stats-json", str(out / "plant.json"), *bus_args, *plant_faults],
+                                                  "--stats-json", str(out / "plant.json"), *bus_args, *plant_faults,
+                                                  "--priority", str(emulator_priority)],
                              log_path=str(logs / "plant.log"))
         children.append(plant)
         plant.wait_line("READY", PLANT_READY_TIMEOUT_S)
@@ -136,8 +146,8 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             run_args += ["--fault", f]
         if opts.candump:
             run_args += ["--candump", str(Path(opts.candump).resolve())]
-        if opts.priority > 0:
-            run_args += ["--priority", str(opts.priority)]
+        if priority > 0:
+            run_args += ["--priority", str(priority)]
         if opts.cpu is not None:
             run_args += ["--cpu", str(opts.cpu)]
         ctrl = Child.python("controller", "hil.cli", run_args, log_path=str(logs / "controller.log"))

@@ -102,6 +102,29 @@ def make_pacer(clock: str, period_s: float) -> Pacer:
     raise ValueError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")
 
 
+def realtime_permitted() -> bool:
+    """Can this process use SCHED_FIFO (root, CAP_SYS_NICE or an RLIMIT_RTPRIO)?"""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    if os.geteuid() == 0:
+        return True
+    try:
+        import resource
+
+        return resource.getrlimit(resource.RLIMIT_RTPRIO)[0] > 0
+    except (ImportError, ValueError, OSError):
+        return False
+
+
+def set_fifo(priority: int) -> str | None:
+    """SCHED_FIFO for this process (threads started later inherit it); a warning if refused."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as err:
+        return f"SCHED_FIFO priority {priority} not permitted: {err}"
+    return None
+
+
 def prepare_realtime(*, priority: int = 0, cpu: int | None = None, lock_memory: bool = False) -> list[str]:
     """Best-effort real-time set-up; returns warnings for what was asked and not permitted.
 
@@ -124,11 +147,8 @@ def prepare_realtime(*, priority: int = 0, cpu: int | None = None, lock_memory: 
             os.sched_setaffinity(0, {cpu})
         except (OSError, ValueError) as err:
             warnings.append(f"cannot pin to CPU {cpu}: {err}")
-    if priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except (OSError, AttributeError) as err:
-            warnings.append(f"SCHED_FIFO priority {priority} not permitted: {err}")
+    if priority > 0 and (warning := set_fifo(priority)) is not None:
+        warnings.append(warning)
     gc.collect()
     gc.freeze()
     return warnings

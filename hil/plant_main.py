@@ -39,7 +39,7 @@ def build_plant(s: Scenario) -> ArmPlant:
 
 
 def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str | None = None,
-              faults: tuple[str, ...] = ()) -> int:
+              faults: tuple[str, ...] = (), priority: int = 0) -> int:
     """Serve the emulated drives until SIGINT/SIGTERM. `ready(text)` is called once listening.
 
     faults: drive-side `--fault` specs (drive_fault:JOINT,T[,CODE], heartbeat_loss:JOINT,T).
@@ -50,6 +50,11 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
     if plan.hub or plan.controller or plan.process:
         raise HilError("hil plant --fault takes drive faults only (drive_fault, heartbeat_loss)")
     events = plant_fault_events(plan.plant, cfg.joint_names)
+    if priority > 0:  # the emulated drives are hardware: they must not wait for a CPU
+        from hil.pacing import set_fifo
+
+        if (warning := set_fifo(priority)) is not None:
+            sys.stderr.write(f"hil plant: warning: {warning}\n")
     plant = build_plant(cfg.scenario)
     groups = group_joints(cfg)
     opened = []

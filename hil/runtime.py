@@ -245,7 +245,7 @@ class ControlLoop:
                 if n_cycles is not None and k >= n_cycles:
                     break
             t_io0 = time.monotonic_ns()
-            self.frames.reset(k)
+            self.frames.reset(seq)  # frames carry the record's seq, like everything recorded
             for bus in self.buses:
                 bus.begin_cycle()
             # lockstep waits for the plant (determinism), but not again and again for a frame

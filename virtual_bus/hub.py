@@ -749,7 +749,15 @@ def run_hub(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--window", type=float, default=1.0, help="bus load window, s")
     p.add_argument("--spin-us", type=float, default=DEFAULT_SPIN_S * 1e6,
                    help="realtime: poll instead of sleeping this long before each end of frame")
+    p.add_argument("--priority", type=int, default=0,
+                   help="SCHED_FIFO priority of the hub (0 = normal): the wire must not wait for a CPU")
     args = p.parse_args(argv)
+    if args.priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.priority))
+        except (OSError, AttributeError) as err:
+            print(f"hub: warning: SCHED_FIFO {args.priority} not permitted ({err}); running at normal priority",
+                  file=sys.stderr)
     try:
         hub = Hub(args.socket, bitrate=args.bitrate, data_bitrate=args.data_bitrate, fd=args.fd,
                   timing=args.timing, faults=FaultConfig.parse(args.fault),

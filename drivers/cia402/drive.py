@@ -120,6 +120,7 @@ class Cia402Bus:
         sdo_timeout: float = 0.2,
         heartbeat_ms: int = 100,
         master_node_id: int = 127,
+        pipelined: bool = False,
     ) -> None:
         self._joints = tuple(joints)
         check_joints(self._joints)
@@ -140,6 +141,11 @@ class Cia402Bus:
         self._sink = frame_sink
         self._sdo_timeout = sdo_timeout
         self._heartbeat_ms = heartbeat_ms
+        # pipelined: SYNC goes out right after the commands, so the drives' answers travel while
+        # the host sleeps and are read at the next cycle's start (the state is one period old,
+        # the torque is applied one period sooner: the same sample-to-actuation delay, without
+        # waiting ≥ 400 µs of wire time inside every cycle)
+        self._pipelined = pipelined
         self._master_id = master_node_id
         self._eds = str(Path(eds_path) if eds_path is not None else DEFAULT_EDS_PATH)
         self._network = _HostNetwork(self)
@@ -345,6 +351,8 @@ class Cia402Bus:
             status.lifecycle = DriveLifecycle.ACTIVE
             status.fault, status.fault_text = False, ""
         self._active = True
+        if self._pipelined:
+            self._sync()  # the first cycle reads the answers to this one
 
     def _configure(self, i: int) -> None:
         joint, node = self._joints[i], self._nodes[i]
@@ -453,7 +461,15 @@ class Cia402Bus:
     # --- cyclic ------------------------------------------------------------------------
 
     def begin_cycle(self) -> None:
-        """Send SYNC; frames still queued from earlier cycles are taken first (as late)."""
+        """Send SYNC (pipelined: it went out with the last commands); late frames are taken first."""
+        if self._pipelined:
+            self._maybe_heartbeat()
+            return
+        self._sync()
+        self._maybe_heartbeat()
+
+    def _sync(self) -> None:
+        """Take what is still queued (as late), then SYNC: the TPDOs after it are this cycle's."""
         while (msg := self._bus.recv(0.0)) is not None:
             self._on_frame(msg, cyclic=False)
         fresh = self._fresh
@@ -461,7 +477,6 @@ class Cia402Bus:
             fresh[i] = False
         self._missing = len(fresh)
         self._send(codec.Broadcast.SYNC, b"")
-        self._maybe_heartbeat()
 
     def collect(self, deadline: float) -> int:
         """Receive until every joint's TPDO1 of this cycle arrived or the deadline; count missing."""
@@ -494,6 +509,8 @@ class Cia402Bus:
             if self._status[i].lifecycle == DriveLifecycle.ACTIVE:
                 permille = codec.torque_permille(float(torque[i]), joint.scaling, joint.max_torque_permille)
             self._send(self._rpdo_ids[i], codec.encode_rpdo1(Controlword.ENABLE_OPERATION, permille))
+        if self._pipelined:
+            self._sync()  # the drives latch these commands at this SYNC and sample for the next cycle
 
     def statuses(self) -> list[DriveStatus]:
         return [dataclasses.replace(s) for s in self._status]
