@@ -306,8 +306,9 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     tau_cmd = np.zeros(n)
     parts = {bus: (np.zeros(len(ix)), np.zeros(len(ix))) for bus, (ix, _) in by_bus.items()}
     names = list(cfg.joint_names)
-    # The loop tags frames with its schedule slot k (deadline base + k·period), which runs ahead
-    # of seq when deadlines lost to a stall are skipped; t = k·period exactly, so k is recovered.
+    # The loop tags frames with the record's seq; its schedule slot k (deadline base + k·period)
+    # runs ahead of seq when deadlines lost to a stall are skipped, and t = k·period exactly,
+    # so k is recovered from t for the clock base and the controller's dt.
     period_ns = make_pacer(clock, 1.0 / rate).period_ns
     slots = [int(round(float(t) * 1e9 / period_ns)) for t in cycles["t"]]
     # start-up traffic (NMT, SDO, the enable sequence's RPDO1s) carries cycle tag 0 too; the loop
@@ -319,7 +320,7 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     prev_slot = -1
     for row, slot in zip(cycles, slots):
         k = int(row["seq"])
-        hi = int(np.searchsorted(frame_cycles, slot, side="right"))
+        hi = int(np.searchsorted(frame_cycles, k, side="right"))
         commands: dict[int, bytes] = {}  # joint index -> first cyclic command frame of the cycle
         fed = False
         for fr in frames[lo:hi]:
