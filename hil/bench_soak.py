@@ -20,9 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -50,7 +48,7 @@ class SoakOptions:
     json_path: str | None = None
     sample_s: float = DEFAULT_SAMPLE_S
     warmup_s: float | None = None  # None: min(60 s, a fifth of the run)
-    priority: int = 0  # > 0: hub, plant and controller under SCHED_FIFO at this priority (chrt)
+    priority: int | None = None  # the controller's SCHED_FIFO (hub, plant: 10 less); None = the demo's default
     clock: str = "realtime"  # lockstep: as fast as the plant answers (memory and sequences, no timing)
 
 
@@ -135,18 +133,6 @@ def check_sequences(path: str | os.PathLike[str]) -> dict[str, Any]:
             "frame_seq_backwards": frame_backwards, "error": error}
 
 
-def _child(name: str, module: str, args: list[str], log_path: str, priority: int) -> Any:
-    """A Child like Child.python, optionally under `chrt -f priority` (the whole process tree:
-    on a shared machine the other users' load is what makes a realtime soak fail)."""
-    from hil.procs import Child
-
-    if priority <= 0:
-        return Child.python(name, module, args, log_path=log_path)
-    env = dict(os.environ)
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    return Child(name, ["chrt", "-f", str(priority), sys.executable, "-m", module, *args], log_path=log_path, env=env)
-
-
 def _cmdline(pid: int) -> str:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
@@ -216,8 +202,10 @@ class _Sampler:
 
 def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
     """Run hub(s) + plant + controller in realtime for opts.duration_s; the report as a dict."""
-    from hil.demo import HUB_READY_TIMEOUT_S, PLANT_READY_TIMEOUT_S
-    from hil.procs import Child
+    from rich.console import Console
+
+    from hil.demo import DemoOptions, run_demo
+    from hil.errors import HilError
     from hil.service import run_dir
 
     say = log or (lambda m: print(m, file=sys.stderr))
@@ -227,55 +215,29 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
         raise SoakError(f"--duration must be > 0 s, got {opts.duration_s}")
     warmup = opts.warmup_s if opts.warmup_s is not None else min(DEFAULT_WARMUP_S, opts.duration_s / 5.0)
     out = run_dir(cfg, opts.out_dir)
-    logs = out / "logs"
-    logs.mkdir(exist_ok=True)
-    sockets = Path(tempfile.mkdtemp(prefix="hil-soak-", dir="/tmp"))
-    children: list[Child] = []
-    pids: dict[str, int] = {}
-    try:
-        overrides: dict[str, tuple[str, str]] = {}
-        for b in cfg.buses:
-            if b.interface == "hilbus" and b.channel == "auto":
-                path = str(sockets / f"{b.name}.sock")
-                args = ["--socket", path, "--bitrate", str(b.bitrate),
-                        "--timing", "virtual" if opts.clock == "lockstep" else "realtime",
-                        "--stats-json", str(out / f"hub-{b.name}.json")]
-                if b.fd:
-                    args += ["--fd", "--data-bitrate", str(b.data_bitrate)]
-                hub = _child(f"hub {b.name}", "virtual_bus.hub", args, str(logs / f"hub-{b.name}.log"), opts.priority)
-                children.append(hub)
-                hub.wait_line("READY", HUB_READY_TIMEOUT_S)
-                pids[f"hub-{b.name}"] = hub.proc.pid
-                overrides[b.name] = ("hilbus", path)
-        bus_args = [a for name, (i, c) in overrides.items() for a in ("--bus", f"{name}={i}:{c}")]
-        plant = _child("plant", "hil.cli", ["plant", "--config", cfg.path, "--clock", opts.clock,
-                                            "--stats-json", str(out / "plant.json"), *bus_args],
-                       str(logs / "plant.log"), opts.priority)
-        children.append(plant)
-        plant.wait_line("READY", PLANT_READY_TIMEOUT_S)
-        pids["plant"] = plant.proc.pid
-        # telemetry stays on (the soak runs the whole service), on a port the OS picks: a fixed
-        # one races with other runs on a shared machine
-        listen = "tcp/127.0.0.1:0" if cfg.telemetry.enabled and not cfg.telemetry.zenoh_config else None
-        run_args = ["run", "--config", cfg.path, "--clock", opts.clock, "--duration", str(opts.duration_s),
-                    "--out", str(out), "--summary-json", str(out / "controller.json"), "--progress", *bus_args]
-        if listen:
-            run_args += ["--zenoh-listen", listen]
-        ctrl = _child("controller", "hil.cli", run_args, str(logs / "controller.log"), opts.priority)
-        children.append(ctrl)
-        pids = {"controller": ctrl.proc.pid, **pids}
-        sampler = _Sampler(pids, opts.sample_s)
+    holder: dict[str, _Sampler] = {}
+
+    def started(pids: dict[str, int]) -> None:
+        holder["sampler"] = sampler = _Sampler(pids, opts.sample_s)
         sampler.thread.start()
-        say(f"soak: {opts.duration_s:g} s {opts.clock}, controller pid {ctrl.proc.pid}, recording in {out}")
-        code = ctrl.stream_lines(lambda line: None)  # PROGRESS lines: read so the pipe never fills
-        sampler.stop.set()
-        sampler.thread.join(timeout=5.0)
-        for c in children:
-            c.stop()
+        say(f"soak: {opts.duration_s:g} s {opts.clock}, controller pid {pids['controller']}, recording in {out}")
+
+    # the whole service as `hil demo` runs it (telemetry on a port the OS picks: a fixed one
+    # races with other runs on a shared machine)
+    demo = DemoOptions(clock=opts.clock, duration_s=opts.duration_s, out_dir=str(out), priority=opts.priority,
+                       zenoh_listen="tcp/127.0.0.1:0", on_started=started)
+    try:
+        result = run_demo(cfg, demo, console=Console(stderr=True, quiet=True))
+        code = int(result.get("exit_code", 0))
+    except HilError as err:
+        raise SoakError(str(err)) from err
     finally:
-        for c in children:
-            c.close()
-        shutil.rmtree(sockets, ignore_errors=True)
+        if "sampler" in holder:
+            holder["sampler"].stop.set()
+            holder["sampler"].thread.join(timeout=5.0)
+    if "sampler" not in holder:
+        raise SoakError("the controller never started")
+    sampler = holder["sampler"]
     summary_path = out / "controller.json"
     if not summary_path.exists():
         raise SoakError(f"the controller exited with code {code} without a summary (see {logs / 'controller.log'})")
@@ -361,8 +323,8 @@ def register_bench(bench_subparsers: Any) -> None:
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
                    help="realtime (default): the HIL as deployed; lockstep: as fast as possible, memory and "
                         "sequences only (--duration is then simulated seconds)")
-    p.add_argument("--priority", type=int, default=0,
-                   help="run hub, plant and controller under SCHED_FIFO at this priority (chrt -f; 0 = off)")
+    p.add_argument("--priority", type=int, default=None,
+                   help="the controller's SCHED_FIFO priority, hub and plant 10 less (default: the demo's; 0 = off)")
     p.set_defaults(func=cmd_soak)
 
 

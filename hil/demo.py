@@ -45,6 +45,7 @@ class DemoOptions:
     cpu: int | None = None  # pin the controller to this CPU (`hil run --cpu`)
     on_cycle: Callable[[int], None] | None = None  # called with the cycle count at each PROGRESS line
     candump: str | None = None  # also write the bus traffic as .log / .asc / .blf
+    on_started: Callable[[dict[str, int]], None] | None = None  # pids of the children once all run
 
 
 def port_free(host: str, port: int) -> bool:
@@ -152,6 +153,9 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             run_args += ["--cpu", str(opts.cpu)]
         ctrl = Child.python("controller", "hil.cli", run_args, log_path=str(logs / "controller.log"))
         children.append(ctrl)
+        if opts.on_started is not None:
+            hubs = {f"hub-{c.name.split(' ', 1)[1]}": c.proc.pid for c in children if c.name.startswith("hub ")}
+            opts.on_started({"controller": ctrl.proc.pid, "plant": plant.proc.pid, **hubs})
         total = int(round(opts.duration_s * cfg.controller.rate_hz))
         with Progress(TextColumn(f"[bold]{cfg.robot}[/] {opts.clock}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
                       TextColumn("{task.fields[status]}"), TimeRemainingColumn(), console=console, transient=True) as bar:
