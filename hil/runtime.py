@@ -24,15 +24,19 @@ from hil.supervisor import FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, 
 #: (3 joints CiA 402 = 1 SYNC + 3 RPDO + 3 TPDO1 + 0.3 TPDO2; a babbling node adds more).
 MAX_FRAMES_PER_CYCLE = 256
 EPOCH_2001_S = 978_307_200.0
+#: how often (cycles) the loop reads drive status for faults besides EMCY frames
+DRIVE_CHECK_EVERY = 10
 #: how often drive and bus status go to telemetry and the recording
 STATUS_PERIOD_S = 0.5
 #: lockstep: how long to wait for feedback that was already missing in the previous cycle
 LOCKSTEP_RETRY_WAIT_S = 0.02
 #: lockstep: the wait once a frame has been lost in this run (a lossy bus, an injected fault)
 LOCKSTEP_LOSSY_WAIT_S = 0.1
-#: realtime: how long after sending SYNC the loop waits for feedback, as a share of the period
-#: (3 CiA 402 TPDO1 take ≥ 380 µs of wire time after a SYNC at 1 Mbit/s)
-COLLECT_WINDOW = 0.7
+#: realtime: how long from the cycle's start the loop waits for feedback, as a share of the
+#: period. CiA 402 at 1 kHz needs 617 µs of wire time per cycle in sequence (3 RPDO, SYNC,
+#: 3 TPDO1) plus the host's path: when that chain runs longer than a period, waiting (the cycle
+#: overruns, is counted, and the schedule skips a slot) beats declaring the feedback lost.
+COLLECT_WINDOW = 0.9
 
 
 class FrameCollector:
@@ -158,6 +162,7 @@ class ControlLoop:
         self.lockstep = lockstep
         self.progress = progress
         self.soft_start_s = soft_start_s
+        self._emcy_seen = 0
         self.remote = remote  # hil.remote.RemoteControl: authenticated commands, applied between cycles
         self.q_start: np.ndarray | None = None
         self.stop_requested = False
@@ -179,11 +184,21 @@ class ControlLoop:
             self.dq[ix] = dq
             self.tau_meas[ix] = tau
 
-    def _check_drives(self) -> None:
-        """Bus-off (from error frames) and drive faults (EMCY, statusword, MIT error) stop the robot."""
+    def _check_drives(self, k: int) -> None:
+        """Bus-off (from error frames) and drive faults (EMCY, statusword, MIT error) stop the robot.
+
+        Bus-off is checked every cycle; drive status (a copy per drive) every DRIVE_CHECK_EVERY
+        cycles, or at once when an EMCY came in: a faulted drive has already cut its own torque.
+        """
         for bus in self.buses:
-            if bus.counters.bus_off:
+            counters = bus.counters
+            if counters.bus_off:
                 self.supervisor.bus_error(f"bus {bus.name}: bus-off (error frame CAN_ERR_BUSOFF)")
+        emcy = sum(bus.counters.emcy for bus in self.buses)
+        if k % DRIVE_CHECK_EVERY and emcy == self._emcy_seen:
+            return
+        self._emcy_seen = emcy
+        for bus in self.buses:
             for status in bus.statuses():
                 if status.fault:
                     self.supervisor.drive_fault(f"{status.joint} (node {status.node_id}): "
@@ -264,7 +279,7 @@ class ControlLoop:
                 missing += bus.collect(io_deadline)
             missing_before = missing
             self._gather()
-            self._check_drives()
+            self._check_drives(k)
             t_c0 = time.monotonic_ns()
             t = self.pacer.loop_time(k)
             ref = self.reference(t)

@@ -163,11 +163,12 @@ class Emulator:
             dq[self._braked] = 0.0
             self.plant.reset(q, dq)
 
-    def _move(self, duration: float) -> None:
-        """Integrate the arm for `duration`, then hold the braked joints."""
+    def _move(self, duration: float, tau: np.ndarray | None = None) -> None:
+        """Integrate the arm for `duration` (on `tau`, default the drives' torques now), then
+        hold the braked joints."""
         self._update_brakes()
         if duration > 0:
-            self.plant.advance(self._torques().copy(), duration)
+            self.plant.advance(self._torques().copy() if tau is None else tau, duration)
         self._apply_brakes()
         self._fire_faults()
 
@@ -210,6 +211,23 @@ class Emulator:
         if self.on_trigger is not None:
             self.on_trigger(self.plant.t)
 
+    def _answer_then_integrate(self, eb: EmulatedBus, now: float) -> None:
+        """Realtime SYNC on the only SYNC bus: the drives answer at once with the arm as
+        integrated so far (a drive samples in microseconds; a plant step takes longer), then the
+        arm catches up with the wall clock on the torque that held until this SYNC, and the next
+        period is integrated on the torque just latched, while the controller computes."""
+        held = self._torques().copy()
+        eb.group.on_sync(self.device_time(now))
+        target = now - self._t0
+        if target > self.plant.t:
+            self._move(target - self.plant.t, held)
+        self.stats.triggers += 1
+        self._move(self.period_s)
+        self.stats.plant_time_s = self.plant.t
+        self._publish_state()
+        if self.on_trigger is not None:
+            self.on_trigger(self.plant.t)
+
     # -- frames ----------------------------------------------------------------------------
     def handle(self, eb: EmulatedBus, msg: can.Message, now: float) -> None:
         """One received frame; `now` is the wall clock (monotonic)."""
@@ -218,13 +236,12 @@ class Emulator:
         if eb.group.is_sync(msg):
             # with several SYNC buses, the first one's SYNC is the cycle boundary; the others
             # only make their drives sample the (already advanced) arm
+            if eb is self._primary and self._predict and self._released:
+                self._answer_then_integrate(eb, now)
+                return
             if eb is self._primary:
                 self._trigger(now)
             eb.group.on_sync(self.device_time(now))
-            if self._predict and self._released:
-                # answer first, integrate after: the torque just latched holds until the next
-                # SYNC, so the next period can be integrated now, while the controller computes
-                self._move(self.period_s)
             return
         if self.clock == "realtime" and self._primary is None:
             # MIT motors apply a command on receipt: the arm must be where it is now first.
