@@ -166,6 +166,11 @@ def _extensions() -> list:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bus"]:  # the hub has its own argument parser: hand it everything after `bus`
+        from virtual_bus.hub import run_hub
+
+        return int(run_hub(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
