@@ -239,7 +239,7 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     from hil.pacing import make_pacer
     from hil.readback import read_recording
     from hil.service import make_supervisor
-    from hil.supervisor import FLAG_STOPPING, StopReason
+    from hil.supervisor import FLAG_STOPPING, StopReason, controller_step
 
     path = os.fspath(path)
     rec = read_recording(path)
@@ -317,7 +317,8 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     base = int(cycles["stamp_ns"][0]) - slots[0] * period_ns if len(cycles) else 0
     startup_before = base - (period_ns // 2 if clock == "realtime" else 0)
     lo = 0
-    prev_slot = -1
+    prev_slot = -1  # slot of the controller's last step
+    held = np.zeros(n)  # the command held while feedback is missing
     for row, slot in zip(cycles, slots):
         k = int(row["seq"])
         hi = int(np.searchsorted(frame_cycles, k, side="right"))
@@ -348,9 +349,13 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
         diverged = _compare(result, k, names, "q", row["q"], q) | _compare(result, k, names, "dq", row["dq"], dq)
         ref = Reference(q=np.array(row["q_d"]), dq=np.array(row["dq_d"]), ddq=np.array(row["ddq_d"]))
         reason = supervisor.check_feedback(q, dq, int(row["missing"]))
-        step_dt = dt if prev_slot < 0 else (slot - prev_slot) * dt  # the time that passed, as the loop does
-        prev_slot = slot
-        tau_ctrl, state = controller.step(state, Measurement(q.copy(), dq.copy()), ref, step_dt)
+        step_dt = controller_step(int(row["missing"]), slot, prev_slot, dt)  # as the loop decides
+        if step_dt is None:
+            tau_ctrl = held
+        else:
+            tau_ctrl, state = controller.step(state, Measurement(q.copy(), dq.copy()), ref, step_dt)
+            held = tau_ctrl
+            prev_slot = slot
         supervisor.limit_torque(tau_ctrl, tau_cmd)
         stopping = reason is not StopReason.NONE or supervisor.reason is not StopReason.NONE
         if int(row["flags"]) & FLAG_STOPPING and not stopping:

@@ -18,7 +18,8 @@ from hil.record import FRAME_DTYPE, FRAME_FLAG_BRS, FRAME_FLAG_ERROR, FRAME_FLAG
     FRAME_FLAG_REMOTE, cycle_dtype
 from hil.stats import LatencyHistogram
 from hil.softstart import blend
-from hil.supervisor import FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, StopReason, Supervisor
+from hil.supervisor import FLAG_HELD, FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, StopReason, Supervisor, \
+    controller_step
 
 #: Frames one cycle can carry before the collector counts the rest as overflow
 #: (3 joints CiA 402 = 1 SYNC + 3 RPDO + 3 TPDO1 + 0.3 TPDO2; a babbling node adds more).
@@ -240,6 +241,8 @@ class ControlLoop:
         k = 0  # schedule slot: deadline k is base + k * period
         seq = 0  # cycles actually run (contiguous in the recording)
         prev_k = -1
+        last_step_k = -1  # slot of the controller's last step
+        self._tau_held = np.zeros(self.n)  # held while feedback is missing (zero before any step)
         missing_before = 0
         lockstep_wait = self.collect_timeout_s
         progress_every = max(1, int(0.1 / dt))
@@ -291,9 +294,16 @@ class ControlLoop:
                     ref = blend(ref, self.q_start, t, self.soft_start_s)
                     soft = FLAG_SOFT_START
             reason = self.supervisor.check_feedback(self.q, self.dq, missing)
-            # the controller gets the time that really passed since its last step (ros2_control #1574)
-            step_dt = dt if prev_k < 0 else (k - prev_k) * dt
-            tau_ctrl, state = self.controller.step(state, Measurement(self.q.copy(), self.dq.copy()), ref, step_dt)
+            # the controller gets the time that really passed since its last step (ros2_control
+            # #1574), bounded; on stale feedback it is not stepped and the last command is held
+            step_dt = controller_step(missing, k, last_step_k, dt)
+            if step_dt is None:
+                tau_ctrl = self._tau_held
+                soft |= FLAG_HELD
+            else:
+                tau_ctrl, state = self.controller.step(state, Measurement(self.q.copy(), self.dq.copy()), ref, step_dt)
+                self._tau_held = tau_ctrl
+                last_step_k = k
             flags = self.supervisor.limit_torque(tau_ctrl, self.tau_cmd) | soft
             if flags & FLAG_TORQUE_LIMITED and self.supervisor.torque_limited_cycles == 1:
                 limited = [n for n, a, b in zip(self.supervisor.joint_names, tau_ctrl, self.tau_cmd) if a != b]

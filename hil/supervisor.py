@@ -13,6 +13,24 @@ import numpy as np
 FLAG_SOFT_START = 0x01
 FLAG_TORQUE_LIMITED = 0x02
 FLAG_STOPPING = 0x04
+FLAG_HELD = 0x08  # feedback missing: the last command was held, the controller not stepped
+
+#: at most this many periods of integration in one controller step after a stall: a step on a
+#: long dt kicks integrators (ISMC's I, ismc_plus's z) by the whole gap at once
+MAX_STEP_PERIODS = 2
+
+
+def controller_step(missing: int, k: int, last_step_k: int, period_s: float) -> float | None:
+    """The dt for the controller at slot k, or None to hold the last command instead.
+
+    Missing feedback means stale q/dq: stepping on them integrates an error that is not there
+    (and, at the first cycle, zeros). The loop and replay both decide with this function.
+    """
+    if missing:
+        return None
+    if last_step_k < 0:
+        return period_s
+    return min(k - last_step_k, MAX_STEP_PERIODS) * period_s
 
 
 class StopReason(enum.IntEnum):
