@@ -11,7 +11,8 @@ import numpy as np
 
 from controller.base import ControlState, Measurement, Reference
 from controller.model import RobotModel
-from controller.params import VectorLike, broadcast, check_dt, positive_scalar, vector
+from controller.params import VectorLike, check_dt, vector
+from controller.sliding import BoundController
 
 CTPD_KEYS = {"omega_n": "omega_n"}
 
@@ -26,17 +27,13 @@ class CTPDParams:
         object.__setattr__(self, "omega_n", vector("omega_n", self.omega_n, gt=0.0))
 
 
-class ComputedTorquePD:
+class ComputedTorquePD(BoundController):
     """``ctpd``."""
 
     PARAM_KEYS = CTPD_KEYS
 
     def __init__(self, model: RobotModel, params: CTPDParams, dt: float, *, name: str = "ctpd") -> None:
-        self.dt = positive_scalar("dt", dt)
-        self.params = broadcast(params, model.n_joints, CTPD_KEYS)
-        self.name = name
-        self.model = model
-        self.n_joints = model.n_joints
+        self._bind(model, params, dt, CTPD_KEYS, name)
         self._kp = self.params.omega_n**2
         self._kd = 2.0 * self.params.omega_n
 

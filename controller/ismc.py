@@ -12,7 +12,6 @@ but keeps exp finite on diverging runs (safeguard 4). I starts at 0 (K(0) = A + 
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,8 +19,8 @@ import numpy as np
 from controller.base import ControlState, Measurement, Reference
 from controller.errors import ParameterError
 from controller.model import RobotModel
-from controller.params import IntegralMode, Switching, VectorLike, broadcast, check_dt, choice, positive_scalar, vector
-from controller.sliding import sliding_terms, sliding_torque, stable_phi
+from controller.params import IntegralMode, Switching, VectorLike, check_dt, choice, positive_scalar, vector
+from controller.sliding import BoundController, sliding_terms, sliding_torque
 
 # Field name -> public parameter name (override key).
 ISMC_KEYS = {
@@ -74,23 +73,15 @@ class ISMCState(ControlState):
     ring_index: int = 0
 
 
-class ISMC:
+class ISMC(BoundController):
     """The paper's controller (``ismc``; ``ismc_sgn`` is the same with switching sgn)."""
 
     PARAM_KEYS = ISMC_KEYS
 
     def __init__(self, model: RobotModel, params: ISMCParams, dt: float, *, name: str = "ismc") -> None:
         """``dt`` is the design period: it sets the default φ and the window length."""
-        dt = positive_scalar("dt", dt)
-        params = broadcast(params, model.n_joints, ISMC_KEYS)
-        if params.phi is None:
-            params = dataclasses.replace(params, phi=stable_phi(model, params.K_max, dt))
-        self.name = name
-        self.model = model
-        self.params = params
-        self.dt = dt
-        self.n_joints = model.n_joints
-        self._window_samples = max(1, round(params.window_s / dt))
+        self._bind(model, params, dt, ISMC_KEYS, name, phi_gain="K_max")
+        self._window_samples = max(1, round(self.params.window_s / self.dt))
 
     def initial_state(self) -> ISMCState:
         n = self.n_joints

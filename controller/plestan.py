@@ -17,7 +17,6 @@ K_init = 5, K_max = 50 N·m.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,8 +24,8 @@ import numpy as np
 from controller.base import ControlState, Measurement, Reference
 from controller.errors import ParameterError
 from controller.model import RobotModel
-from controller.params import Switching, VectorLike, broadcast, check_dt, choice, positive_scalar, vector
-from controller.sliding import sliding_terms, sliding_torque, stable_phi
+from controller.params import Switching, VectorLike, check_dt, choice, vector
+from controller.sliding import BoundController, sliding_terms, sliding_torque
 
 PLESTAN_KEYS = {
     "lam": "lambda", "K_bar": "K_bar", "eps": "eps", "K_min": "K_min", "K_init": "K_init", "K_max": "K_max",
@@ -64,21 +63,13 @@ class PlestanParams:
         put("switching", choice("switching", self.switching, Switching))
 
 
-class PlestanSMC:
+class PlestanSMC(BoundController):
     """``plestan``."""
 
     PARAM_KEYS = PLESTAN_KEYS
 
     def __init__(self, model: RobotModel, params: PlestanParams, dt: float, *, name: str = "plestan") -> None:
-        dt = positive_scalar("dt", dt)
-        params = broadcast(params, model.n_joints, PLESTAN_KEYS)
-        if params.phi is None:
-            params = dataclasses.replace(params, phi=stable_phi(model, params.K_max, dt))
-        self.name = name
-        self.model = model
-        self.params = params
-        self.dt = dt
-        self.n_joints = model.n_joints
+        self._bind(model, params, dt, PLESTAN_KEYS, name, phi_gain="K_max")
 
     def initial_state(self) -> ControlState:
         n = self.n_joints

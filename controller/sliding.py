@@ -114,3 +114,34 @@ def stable_phi(
         phi = margin * dt * inverse_mass_bound(model) * k / 2.0
     phi.setflags(write=False)
     return phi
+
+
+class BoundController:
+    """What every controller object holds: its name, model, design period and parameters
+    broadcast to the model's joints (with φ resolved by the stability rule where it is None).
+
+    Subclasses call ``_bind`` from ``__init__``; the maths stays in their ``step``.
+    """
+
+    name: str
+    model: RobotModel
+    params: object
+    dt: float
+    n_joints: int
+
+    def _bind(self, model: RobotModel, params: object, dt: float, keys: dict[str, str], name: str,
+              *, phi_gain: str | None = None) -> None:
+        """phi_gain: the parameter whose value bounds the switching gain in the φ rule."""
+        import dataclasses
+
+        from controller.params import broadcast, positive_scalar
+
+        dt = positive_scalar("dt", dt)
+        params = broadcast(params, model.n_joints, keys)
+        if phi_gain is not None and getattr(params, "phi") is None:
+            params = dataclasses.replace(params, phi=stable_phi(model, getattr(params, phi_gain), dt))
+        self.name = name
+        self.model = model
+        self.params = params
+        self.dt = dt
+        self.n_joints = model.n_joints

@@ -4,15 +4,14 @@
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from controller.base import ControlState, Measurement, Reference
 from controller.model import RobotModel
-from controller.params import Switching, VectorLike, broadcast, check_dt, choice, positive_scalar, vector
-from controller.sliding import sliding_terms, sliding_torque, stable_phi
+from controller.params import Switching, VectorLike, check_dt, choice, vector
+from controller.sliding import BoundController, sliding_terms, sliding_torque
 
 SMC_KEYS = {"lam": "lambda", "K": "K", "phi": "phi", "switching": "switching"}
 
@@ -33,21 +32,13 @@ class SMCParams:
         object.__setattr__(self, "switching", choice("switching", self.switching, Switching))
 
 
-class FixedGainSMC:
+class FixedGainSMC(BoundController):
     """Classic SMC with a constant switching gain."""
 
     PARAM_KEYS = SMC_KEYS
 
     def __init__(self, model: RobotModel, params: SMCParams, dt: float, *, name: str = "smc") -> None:
-        dt = positive_scalar("dt", dt)
-        params = broadcast(params, model.n_joints, SMC_KEYS)
-        if params.phi is None:
-            params = dataclasses.replace(params, phi=stable_phi(model, params.K, dt))
-        self.name = name
-        self.model = model
-        self.params = params
-        self.dt = dt
-        self.n_joints = model.n_joints
+        self._bind(model, params, dt, SMC_KEYS, name, phi_gain="K")
 
     def initial_state(self) -> ControlState:
         n = self.n_joints

@@ -24,8 +24,8 @@ import numpy as np
 
 from controller.base import ControlState, Measurement, Reference
 from controller.model import RobotModel
-from controller.params import VectorLike, broadcast, check_dt, positive_scalar, vector
-from controller.sliding import sliding_terms
+from controller.params import VectorLike, check_dt, vector
+from controller.sliding import BoundController, sliding_terms
 
 STA_KEYS = {"lam": "lambda", "k1": "k1", "k2": "k2"}
 
@@ -44,17 +44,13 @@ class STAParams:
         object.__setattr__(self, "k2", vector("k2", self.k2, gt=0.0))
 
 
-class SuperTwistingSMC:
+class SuperTwistingSMC(BoundController):
     """``sta``."""
 
     PARAM_KEYS = STA_KEYS
 
     def __init__(self, model: RobotModel, params: STAParams, dt: float, *, name: str = "sta") -> None:
-        self.dt = positive_scalar("dt", dt)
-        self.params = broadcast(params, model.n_joints, STA_KEYS)
-        self.name = name
-        self.model = model
-        self.n_joints = model.n_joints
+        self._bind(model, params, dt, STA_KEYS, name)
 
     def initial_state(self) -> ControlState:
         n = self.n_joints
