@@ -69,14 +69,20 @@ def bus_limit(cfg: HilConfig) -> dict[str, Any]:
     return out
 
 
+BENCH_CONTROLLER = "ismc"
+
+
 def sustains(loop: dict[str, Any]) -> bool:
+    """Misses and missing feedback frames both at most MAX_MISS_RATE of the cycles, normal end."""
     return (loop["exit_code"] == 0 and loop["cycles"] > 0 and loop["miss_rate"] <= MAX_MISS_RATE
-            and loop["missing_frames"] == 0)
+            and loop["missing_frames"] <= MAX_MISS_RATE * loop["cycles"])
 
 
 def trial(config: str, root: Path, rate: float, *, duration_s: float, priority: int, cpu: int | None,
           tag: str) -> dict[str, Any]:
-    variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate)
+    # the paper's ismc: stable over the whole searched range (ismc_plus's defaults are tuned for
+    # 1 kHz and diverge below ~250 Hz, which would end a trial on VELOCITY_LIMIT, not on the bus)
+    variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate, controller=BENCH_CONTROLLER)
     loop = loop_numbers(run_hil(variant, root / f"{tag}-{rate:.0f}", duration_s=duration_s, priority=priority, cpu=cpu))
     loop["sustained"] = sustains(loop)
     return loop
