@@ -61,10 +61,10 @@ def test_cycle_frames_only_for_the_bus_joints() -> None:
     assert [f.per_cycle for f in cycle_frames(cfg, "can1")] == [1, 2, 2, 0.2]
 
 
-def test_sustains_needs_no_missing_frames_and_few_misses() -> None:
-    ok = {"exit_code": 0, "cycles": 10000, "miss_rate": 0.001, "missing_frames": 0}
+def test_sustains_needs_few_missing_frames_and_few_misses() -> None:
+    ok = {"exit_code": 0, "cycles": 10000, "miss_rate": 0.001, "missing_frames": 10}
     assert sustains(ok)
-    assert not sustains(ok | {"missing_frames": 1})
+    assert not sustains(ok | {"missing_frames": 11})
     assert not sustains(ok | {"miss_rate": 0.0011})
     assert not sustains(ok | {"exit_code": 13})
 
