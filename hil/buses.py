@@ -67,7 +67,9 @@ def group_joints(cfg: HilConfig) -> list[BusGroup]:
 def cia402_joints(group: BusGroup) -> list[Any]:
     from drivers.cia402.drive import Cia402Joint
 
-    return [Cia402Joint(name=j.name, node_id=j.node_id, scaling=joint_scaling(j)) for j in group.joints]
+    return [Cia402Joint(name=j.name, node_id=j.node_id, scaling=joint_scaling(j), rpdo_watchdog_ms=j.rpdo_watchdog_ms,
+                        heartbeat_consumer_ms=j.heartbeat_consumer_ms,
+                        abort_connection_option=j.abort_connection_option) for j in group.joints]
 
 
 def mit_motors(group: BusGroup) -> list[Any]:

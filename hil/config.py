@@ -48,6 +48,10 @@ class JointConfig:
     position_min: float = -3.14
     position_max: float = 3.14
     motor_model: str = ""  # MIT: key into configs/motors.toml
+    # CiA 402 drive-side safety, written at every start-up (docs/deploy.md "Drive-side watchdogs")
+    rpdo_watchdog_ms: int = 100  # 0x1400:5: no command for this long while enabled -> the drive faults
+    heartbeat_consumer_ms: int = 0  # 0x1016:1: the drive watches the host's heartbeat (0 = off)
+    abort_connection_option: int = 1  # 0x6007: reaction to a lost host (0 none, 1 fault, 2 disable, 3 quick stop)
 
 
 @dataclass(frozen=True)
@@ -232,6 +236,9 @@ def _joint(t: Table, bus_names: set[str]) -> JointConfig:
         torque_limit=t.number("torque_limit", 20.0, lo=0.0, lo_open=True, hi=10000.0),
         velocity_limit=t.number("velocity_limit", 10.0, lo=0.0, lo_open=True, hi=1000.0),
         position_min=limits[0], position_max=limits[1], motor_model=motor_model,
+        rpdo_watchdog_ms=t.integer("rpdo_watchdog_ms", 100, lo=0, hi=65535),
+        heartbeat_consumer_ms=t.integer("heartbeat_consumer_ms", 0, lo=0, hi=65535),
+        abort_connection_option=t.integer("abort_connection_option", 1, lo=0, hi=3),
     )
     t.finish()
     return cfg

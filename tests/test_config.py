@@ -86,3 +86,16 @@ def test_cli_config_error_is_one_line_and_nonzero(tmp_path: Path) -> None:
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
     assert "joint[1].node_id" in lines[0] and ">= 1" in lines[0]
+
+
+def test_drive_watchdogs_come_from_the_config(tmp_path: Path) -> None:
+    from hil.buses import cia402_joints, group_joints
+
+    text = BASE.replace("rpdo_watchdog_ms = 100 ", "rpdo_watchdog_ms = 20  ", 1)
+    text = text.replace("abort_connection_option = 1 ", "abort_connection_option = 3 ", 1)
+    cfg = load_config(write(tmp_path, text))
+    joints = cia402_joints(group_joints(cfg)[0])
+    assert (joints[0].rpdo_watchdog_ms, joints[0].abort_connection_option) == (20, 3)
+    assert joints[1].rpdo_watchdog_ms == 100  # the default where the file says nothing
+    with pytest.raises(ConfigError, match=r"joint\[0\]\.abort_connection_option: must be <= 3"):
+        load_config(write(tmp_path, BASE.replace("abort_connection_option = 1 ", "abort_connection_option = 7 ", 1)))
