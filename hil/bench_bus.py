@@ -80,8 +80,8 @@ def sustains(loop: dict[str, Any]) -> bool:
 
 def trial(config: str, root: Path, rate: float, *, duration_s: float, priority: int, cpu: int | None,
           tag: str) -> dict[str, Any]:
-    # the paper's ismc: stable over the whole searched range (ismc_plus's defaults are tuned for
-    # 1 kHz and diverge below ~250 Hz, which would end a trial on VELOCITY_LIMIT, not on the bus)
+    # the paper's ismc: at low rates ismc_plus's softer layer lets the scenario's initial-error
+    # transient exceed the 10 rad/s velocity limit (VELOCITY_LIMIT would end the trial, not the bus)
     variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate, controller=BENCH_CONTROLLER)
     loop = loop_numbers(run_hil(variant, root / f"{tag}-{rate:.0f}", duration_s=duration_s, priority=priority, cpu=cpu))
     loop["sustained"] = sustains(loop)

@@ -122,7 +122,8 @@ def test_drive_watchdogs_stop_the_arm_when_the_controller_goes_silent(tmp_path: 
     At 200 Hz, so that a loaded 2-core CI machine still runs the loop cleanly until the fault.
     """
     config = tmp_path / "robot.toml"
-    # the paper's ismc: ismc_plus's default gains are tuned for 1 kHz (docs/controllers.md)
+    # the paper's ismc: at 200 Hz ismc_plus's initial-error transient of this scenario exceeds the
+    # 10 rad/s velocity limit without a soft start (a stop before the fault under test)
     text = (CONFIGS / "arm3dof.toml").read_text().replace("rate_hz = 1000.0", "rate_hz = 200.0")
     text = text.replace("[controller]", '[controller]\nname = "ismc"', 1)
     config.write_text(text.replace('scenario = "scenarios/arm3dof.toml"', f'scenario = "{CONFIGS}/scenarios/arm3dof.toml"'))
