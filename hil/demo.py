@@ -297,10 +297,13 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
     loop = summary["loop"]
     bus = dict(summary["bus"])
     hub_loads = []
+    hub_faults: dict[str, dict[str, int]] = {}
     for b in cfg.buses:
         hub_stats = out / f"hub-{b.name}.json"
         if hub_stats.exists():
             stats = json.loads(hub_stats.read_text())
+            if stats.get("fault_config"):
+                hub_faults[b.name] = dict(stats.get("faults", {}))
             if "load" in stats and stats.get("timing") == "realtime":  # a virtual clock is always busy
                 hub_loads.append(stats["load"])
     return {
@@ -314,7 +317,8 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
         "loop": {k: loop[k] for k in ("rate_hz", "cycles", "late_us_p50", "late_us_p99", "late_us_max", "missed")}
         | {"compute_us_p50": loop["compute_us_p50"], "missing_frames": loop["missing_frames"]},
         "bus": {"load": bus["load"], "loads": bus.get("loads"), "frames_tx": bus["frames_tx"], "frames_rx": bus["frames_rx"],
-                "hub_load": hub_loads or None},
+                "hub_load": hub_loads or None, "counters": bus.get("counters"),
+                "injected": hub_faults or None},
         "recording": recording,
         "telemetry": summary.get("telemetry"),
         "stop_reason": summary.get("stop_reason"),

@@ -150,3 +150,24 @@ def test_plant_crash_is_lost_feedback(tmp_path: Path) -> None:
     result = demo(tmp_path, 2.0, "plant_crash:0.5")
     assert result["exit_code"] == int(StopReason.FEEDBACK_LOST), result["stop_detail"]
     assert read_recording(result["recording"]).complete
+
+
+@pytest.mark.parametrize("fault,injected", [
+    ("burst:0.002,5", "burst_dropped"),
+    ("delay:0.002,0.003", "delay_spikes"),
+    ("corrupt:0.002", "corrupted"),
+    ("babble:0x001,2000,0.5,0.3", "babble_frames"),
+])
+def test_wire_faults_are_survived_and_recorded(tmp_path: Path, fault: str, injected: str) -> None:
+    """Bursts, delay spikes, corrupted payloads and a babbling node: the loop keeps its
+    schedule, counts what it saw, never crashes a decoder, and the recording is complete."""
+    result = demo(tmp_path, 1.5, fault, "seed:3")
+    assert result["bus"]["injected"]["can0"][injected] > 0, result["bus"]["injected"]
+    assert result["exit_code"] in (0, int(StopReason.VELOCITY_LIMIT), int(StopReason.POSITION_LIMIT)), result["stop_detail"]
+    rec = read_recording(result["recording"])
+    assert rec.complete and np.array_equal(rec.cycles["seq"], np.arange(rec.cycles.size))
+    counters = result["bus"]["counters"]["can0"]
+    if injected == "burst_dropped":
+        assert result["loop"]["missing_frames"] > 0
+    if injected == "babble_frames":
+        assert counters["unknown"] > 0  # the babbler's id is nobody's: counted, ignored
