@@ -13,9 +13,9 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from controller.base import Measurement, Reference
+from hil.candump import message_flags
 from hil.pacing import Pacer
-from hil.record import FRAME_DTYPE, FRAME_FLAG_BRS, FRAME_FLAG_ERROR, FRAME_FLAG_EXTENDED, FRAME_FLAG_FD, \
-    FRAME_FLAG_REMOTE, cycle_dtype
+from hil.record import FRAME_DTYPE, cycle_dtype
 from hil.stats import LatencyHistogram
 from hil.softstart import blend
 from hil.supervisor import FLAG_HELD, FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, StopReason, Supervisor, \
@@ -94,18 +94,7 @@ class FrameBuffer:
         row["cycle"] = self.cycle
         row["bus"] = bus_index
         row["tx"] = tx
-        flags = 0
-        if msg.is_extended_id:
-            flags |= FRAME_FLAG_EXTENDED
-        if msg.is_fd:
-            flags |= FRAME_FLAG_FD
-        if msg.bitrate_switch:
-            flags |= FRAME_FLAG_BRS
-        if msg.is_error_frame:
-            flags |= FRAME_FLAG_ERROR
-        if msg.is_remote_frame:
-            flags |= FRAME_FLAG_REMOTE
-        row["flags"] = flags
+        row["flags"] = message_flags(msg)
         data = msg.data
         n = len(data)
         row["dlc"] = n
