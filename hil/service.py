@@ -22,7 +22,8 @@ from hil.config import HilConfig
 from hil.errors import HilError, StartFailed
 from hil.pacing import make_pacer, prepare_realtime
 from hil.plant_main import scenario_reference
-from hil.runtime import ControlLoop, FrameBuffer, FrameCollector, JointMap, LoopResult
+from hil.frames import FrameBuffer, FrameCollector
+from hil.runtime import ControlLoop, JointMap, LoopResult
 from hil.supervisor import JointLimits, StopReason, Supervisor
 from virtual_bus.timing import frame_duration_s
 

@@ -18,7 +18,7 @@ from hil.errors import RecordingError
 from hil.readback import read_recording
 from hil.record import (FRAME_DTYPE, FRAME_FLAG_BRS, FRAME_FLAG_ERROR, FRAME_FLAG_EXTENDED, FRAME_FLAG_FD,
                         FRAME_FLAG_REMOTE)
-from hil.runtime import FrameBuffer, FrameCollector
+from hil.frames import FrameBuffer, FrameCollector
 from hil.sink import RecorderSpec, RecordSink
 
 from _hil_records import make_cycles
