@@ -250,3 +250,77 @@ def test_frame_message_round_trip(values) -> None:
     assert abs(int(back[0]["stamp_ns"]) - values["stamp_ns"]) <= 256  # float seconds near 1.7e9
     for name in ("bus", "tx", "flags", "dlc", "can_id", "data"):
         assert np.array_equal(back[0][name], row[0][name]), name
+
+
+def _reference_row(row: np.void, bus: int, msg: can.Message, tx: bool, cycle: int) -> None:
+    """The loop's row, field by field (what FrameBuffer.add wrote before it packed the row)."""
+    from hil.candump import message_flags
+
+    row["stamp_ns"] = int(msg.timestamp * 1e9)
+    row["cycle"], row["bus"], row["tx"], row["flags"] = cycle, bus, tx, message_flags(msg)
+    n = len(msg.data)
+    row["dlc"], row["can_id"] = n, msg.arbitration_id
+    row["data"][:n] = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+
+
+_message = st.builds(
+    lambda kind, ext, brs, arb, data, dlc, stamp: can.Message(
+        timestamp=stamp, arbitration_id=arb if ext or kind == "error" else arb & 0x7FF,
+        is_extended_id=ext, is_fd=kind == "fd", bitrate_switch=brs and kind == "fd",
+        is_error_frame=kind == "error", is_remote_frame=kind == "remote",
+        dlc=dlc if kind == "remote" else None,
+        data=None if kind == "remote" else (data if kind == "fd" else data[:8]), check=False),
+    st.sampled_from(["classic", "fd", "remote", "error"]), st.booleans(), st.booleans(),
+    st.integers(0, 0x1FFFFFFF), st.binary(max_size=64), st.integers(0, 8),
+    st.floats(1_600_000_000.0, 1_900_000_000.0))
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 3), _message, st.booleans()), min_size=1, max_size=40))
+def test_frame_buffer_rows_and_wire_time_match_the_field_by_field_record(frames_in) -> None:
+    """FrameBuffer.add packs the row in one go and caches wire time per frame kind: every field
+    equals the field-by-field record, bytes past dlc are zero (rows are reused), and the bus time
+    equals the uncached sum."""
+    from virtual_bus.timing import frame_duration_s
+
+    rates = [(1_000_000, 5_000_000), (500_000, 2_000_000), (250_000, None), (125_000, None)]
+    wire_time = lambda msg, i: frame_duration_s(msg, rates[i][0], rates[i][1] if msg.is_fd else None)  # noqa: E731
+    fb = FrameBuffer(capacity=16)
+    fb.use_wire_time(wire_time)
+    fb.rows["data"] = 0xEE  # stale bytes of earlier cycles
+    sink = _ListSink()
+    fb.sink = sink
+    fb.reset(7)
+    expect_busy = [0.0] * 4
+    for bus, msg, tx in frames_in:
+        fb.add(bus, msg, tx)
+        expect_busy[bus] += wire_time(msg, bus)
+    fb.flush()
+    got = np.concatenate(sink.batches)
+    ref = np.zeros(len(frames_in), dtype=FRAME_DTYPE)
+    for i, (bus, msg, tx) in enumerate(frames_in):
+        _reference_row(ref[i], bus, msg, tx, 7)
+    for name in ("stamp_ns", "cycle", "bus", "tx", "flags", "dlc", "can_id"):
+        assert got[name].tolist() == ref[name].tolist(), name
+    assert got["data"].tolist() == ref["data"].tolist()
+    assert fb.tx_total == sum(tx for _, _, tx in frames_in)
+    assert fb.rx_total == len(frames_in) - fb.tx_total
+    assert fb.busy_by_bus[:4].tolist() == pytest.approx(expect_busy, rel=1e-12, abs=0)
+
+
+def test_frame_buffer_stamps_a_non_epoch_timestamp_with_the_local_clock() -> None:
+    import time
+
+    fb = FrameBuffer()
+    before = time.time_ns()
+    fb.add(0, can.Message(timestamp=12.5, arbitration_id=0x80, data=b""), True)
+    after = time.time_ns()
+    assert before <= int(fb.rows[0]["stamp_ns"]) <= after
+
+
+def test_frame_buffer_without_a_sink_counts_overflow() -> None:
+    fb = FrameBuffer(capacity=2)
+    msg = can.Message(timestamp=1.7e9, arbitration_id=0x1, data=b"\x01")
+    for _ in range(5):
+        fb.add(0, msg, False)
+    assert fb.count == 2 and fb.overflow == 3 and fb.rx_total == 5
