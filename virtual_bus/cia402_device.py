@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
+from operator import attrgetter
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import can
 import canopen
@@ -88,6 +90,36 @@ class _Pdo(NamedTuple):
     event_timer_ms: int
     entries: tuple[tuple[MappingEntry, cod.ODVariable], ...]
     nbytes: int
+    #: the cyclic fast path compiled from `entries`, None where the generic path is needed:
+    #: TPDO (struct pack, per entry a getter of the live value); RPDO (struct unpack_from,
+    #: per entry the _Drive attribute it sets)
+    fast: tuple[Callable[..., Any], tuple[Any, ...]] | None = None
+
+
+#: Objects whose value lives in the drive, not in the OD's data store (the read callback's
+#: answers): a function of the drive per index, whatever the subindex.
+_LIVE: dict[int, Callable[["_Drive"], int]] = {
+    Od.STATUSWORD: lambda d: statusword_for(d.state),
+    Od.POSITION_ACTUAL: attrgetter("position_counts"),
+    Od.VELOCITY_ACTUAL: attrgetter("velocity_counts"),
+    Od.TORQUE_ACTUAL: attrgetter("applied_permille"),
+    Od.CONTROLWORD: attrgetter("controlword"),
+    Od.TARGET_TORQUE: attrgetter("target_permille"),
+    Od.MODES_OF_OPERATION_DISPLAY: lambda d: d._u(Od.MODES_OF_OPERATION),
+    Od.ERROR_CODE_402: attrgetter("error_code"),
+    Od.ERROR_REGISTER: lambda d: error_register_for(d.error_code),
+}
+#: RPDO entries the drive keeps as attributes (applied at SYNC without the OD's set_data)
+_RPDO_ATTRS = {Od.CONTROLWORD: "controlword", Od.TARGET_TORQUE: "target_permille"}
+
+
+def _struct_code(var: cod.ODVariable) -> str | None:
+    """The struct code canopen's encode_raw/decode_raw use for `var`, if a plain one with no
+    range to warn about (else the PDO takes the generic path, which does what canopen does)."""
+    packer = var.STRUCT_TYPES.get(var.data_type)
+    if not isinstance(packer, struct.Struct) or var.min is not None or var.max is not None:
+        return None
+    return packer.format.lstrip("<>=!@")
 
 
 class _Drive:
@@ -118,7 +150,15 @@ class _Drive:
         self.rpdos: tuple[_Pdo, ...] = ()
         self.tpdos: tuple[_Pdo, ...] = ()
         self.pdo_dirty = True
+        #: called whenever this drive's PDO set changes (marked dirty or recompiled), so the
+        #: group's COB-ID routes are rebuilt before the next frame is routed
+        self.on_pdo_change: Callable[[], None] = _nothing
         self.frames_ignored = 0
+        #: decoded OD values read on the cyclic path (0x6060, 0x6072, 0x1017, ...) by index,
+        #: subindex: the data store stays the truth, every write through the node drops its
+        #: index here (write callback) and a reset drops everything
+        self._od_cache: dict[int, dict[int, int]] = {}
+        self._by_number: dict[int, _Pdo] = {}
         self._boot(NmtCommand.RESET_NODE)
 
     # --- NMT -----------------------------------------------------------------------------
@@ -136,12 +176,14 @@ class _Drive:
         store.setdefault(Od.RATED_TORQUE, {})[0] = self.od[Od.RATED_TORQUE].encode_raw(
             self.joint.rated_torque_mnm
         )
+        self._od_cache.clear()
         if reset == NmtCommand.RESET_NODE:
             self.controlword = self.previous_controlword = self.target_permille = 0
             self.error_code = 0
             self.state = device_auto_transition(State402.NOT_READY_TO_SWITCH_ON)
         self._power_off_if_enabled()
         self.pdo_dirty = True
+        self.on_pdo_change()
         self.rpdo_latch.clear()
         self.rpdo_time.clear()
         self.master_heartbeat_time = None
@@ -166,37 +208,32 @@ class _Drive:
     # --- object dictionary glue ----------------------------------------------------------
 
     def _u(self, index: int, subindex: int = 0) -> int:
+        subs = self._od_cache.get(index)
+        if subs is not None and subindex in subs:
+            return subs[subindex]
         obj = self.od[index]
         var = obj if isinstance(obj, cod.ODVariable) else obj[subindex]
-        return var.decode_raw(self.node.get_data(index, subindex))
+        value = var.decode_raw(self.node.get_data(index, subindex))
+        if index not in _LIVE:
+            self._od_cache.setdefault(index, {})[subindex] = value
+        return value
 
     def _on_read(self, index: int, subindex: int, od: cod.ODVariable):
-        if index == Od.STATUSWORD:
-            return statusword_for(self.state)
-        if index == Od.POSITION_ACTUAL:
-            return self.position_counts
-        if index == Od.VELOCITY_ACTUAL:
-            return self.velocity_counts
-        if index == Od.TORQUE_ACTUAL:
-            return self.applied_permille
-        if index == Od.CONTROLWORD:
-            return self.controlword
-        if index == Od.TARGET_TORQUE:
-            return self.target_permille
-        if index == Od.MODES_OF_OPERATION_DISPLAY:
-            return self._u(Od.MODES_OF_OPERATION)
-        if index == Od.ERROR_CODE_402:
-            return self.error_code
-        if index == Od.ERROR_REGISTER:
-            return error_register_for(self.error_code)
-        return None
+        live = _LIVE.get(index)
+        return None if live is None else live(self)
 
     def _on_write(self, index: int, subindex: int, od: cod.ODVariable, data: bytes) -> None:
         """Validate and act on SDO writes (raising SdoAbortedError aborts and discards)."""
+        self._act_on_write(index, subindex, od, data)
+        # accepted: the node stores `data` right after this callback returns
+        self._od_cache.pop(index, None)
+
+    def _act_on_write(self, index: int, subindex: int, od: cod.ODVariable, data: bytes) -> None:
         value = od.decode_raw(data)
         if 0x1400 <= index <= 0x1BFF:
             self._check_pdo_write(index, subindex, value)
             self.pdo_dirty = True
+            self.on_pdo_change()
         elif index == Od.CONTROLWORD:
             self.controlword = value
             self._apply_controlword()
@@ -250,8 +287,10 @@ class _Drive:
         """Read the PDO communication and mapping parameters currently in the OD."""
         self.rpdos = tuple(self._compile(0x1400, n) for n in range(4) if 0x1400 + n in self.od)
         self.tpdos = tuple(self._compile(0x1800, n) for n in range(4) if 0x1800 + n in self.od)
+        self._by_number = {p.number: p for p in self.rpdos}
         self.next_event.clear()
         self.pdo_dirty = False
+        self.on_pdo_change()
 
     def _compile(self, comm_base: int, n: int) -> _Pdo:
         comm, mapping = comm_base + n, comm_base + 0x200 + n
@@ -271,11 +310,19 @@ class _Drive:
             event_timer_ms=event_timer,
             entries=tuple(entries),
             nbytes=sum(e.bits for e, _ in entries) // 8,
+            fast=_compile_fast(tuple(entries), rx=comm_base == 0x1400),
         )
 
     # --- PDOs ------------------------------------------------------------------------------
 
     def pack_tpdo(self, pdo: _Pdo) -> bytes:
+        if pdo.fast is not None:
+            pack, getters = pdo.fast
+            return pack(*[get(self) for get in getters])
+        return self._pack_tpdo_generic(pdo)
+
+    def _pack_tpdo_generic(self, pdo: _Pdo) -> bytes:
+        """What canopen does per entry: the live value encoded, else the stored bytes."""
         out = bytearray()
         for entry, var in pdo.entries:
             live = self._on_read(entry.index, entry.subindex, var)
@@ -297,6 +344,11 @@ class _Drive:
             self._apply_controlword()
 
     def _apply_rpdo(self, pdo: _Pdo, data: bytes) -> None:
+        if pdo.fast is not None:
+            unpack_from, attrs = pdo.fast
+            for attr, value in zip(attrs, unpack_from(data)):
+                setattr(self, attr, value)
+            return
         offset = 0
         for entry, var in pdo.entries:
             size = entry.bits // 8
@@ -313,17 +365,28 @@ class _Drive:
                     logger.info("node %d: RPDO%d entry %s rejected: %s", self.joint.node_id, pdo.number, entry, err)
 
     def on_sync(self, send) -> None:
+        if self.sample_tpdos(send):
+            self.apply_latched()
+
+    def sample_tpdos(self, send) -> bool:
+        """SYNC, first half: the synchronous TPDOs due now, sampled and sent; False when not
+        OPERATIONAL (then the SYNC is ignored altogether)."""
         if self.nmt_state != NmtState.OPERATIONAL:
-            return
+            return False
         if self.pdo_dirty:
             self.compile_pdos()
         self.sync_count += 1
+        count = self.sync_count
         for pdo in self.tpdos:
-            if pdo.enabled and pdo.trans_type <= 240:
-                if pdo.trans_type == 0 or self.sync_count % pdo.trans_type == 0:
-                    send(pdo.cob_id, self.pack_tpdo(pdo))
+            trans_type = pdo.trans_type
+            if pdo.enabled and trans_type <= 240 and (trans_type == 0 or count % trans_type == 0):
+                send(pdo.cob_id, self.pack_tpdo(pdo))
+        return True
+
+    def apply_latched(self) -> None:
+        """SYNC, second half: the RPDOs latched since the last SYNC take effect."""
         if self.rpdo_latch:
-            by_number = {p.number: p for p in self.rpdos}
+            by_number = self._by_number
             for number, data in self.rpdo_latch.items():
                 self._apply_rpdo(by_number[number], data)
             self.rpdo_latch.clear()
@@ -428,6 +491,29 @@ class _Drive:
         return self.scaling.permille_to_torque(self.applied_permille)
 
 
+def _nothing() -> None:
+    pass
+
+
+def _compile_fast(entries: tuple[tuple[MappingEntry, cod.ODVariable], ...], *, rx: bool
+                  ) -> tuple[Callable[..., Any], tuple[Any, ...]] | None:
+    """One struct for a whole PDO when every entry is a drive value (TPDO: a live object; RPDO:
+    controlword or target torque) of a plain struct type whose size is the entry's: the same
+    bytes as canopen's per-entry encode_raw/decode_raw, in one call. None otherwise."""
+    codes = []
+    for entry, var in entries:
+        code = _struct_code(var)
+        if code is None or entry.subindex != 0 or struct.calcsize("<" + code) * 8 != entry.bits:
+            return None
+        if (entry.index not in _RPDO_ATTRS) if rx else (entry.index not in _LIVE):
+            return None
+        codes.append(code)
+    layout = struct.Struct("<" + "".join(codes))
+    if rx:
+        return layout.unpack_from, tuple(_RPDO_ATTRS[e.index] for e, _ in entries)
+    return layout.pack, tuple(_LIVE[e.index] for e, _ in entries)
+
+
 def _wrap_int32(value: int) -> int:
     """Encoders roll over; an int32 object wraps like the drive's register would."""
     return (value + 2**31) % 2**32 - 2**31
@@ -450,25 +536,37 @@ class Cia402DeviceGroup:
         self._network = _DeviceNetwork(bus)
         path = Path(eds_path) if eds_path is not None else DEFAULT_EDS_PATH
         self._drives = tuple(_Drive(joint, path, self._network) for joint in joints)
+        for drive in self._drives:
+            drive.on_pdo_change = self._invalidate_routes
         self._by_sdo = {0x600 + d.joint.node_id: d for d in self._drives}
         self._by_name = {d.joint.name: d for d in self._drives}
         self._rpdo_routes: dict[int, tuple[_Drive, _Pdo]] = {}
         self._routes_valid = False
         self._closed = False
+        self._send_lock = self._network.send_lock
 
     @property
     def joint_names(self) -> tuple[str, ...]:
         return tuple(d.joint.name for d in self._drives)
 
     def _send(self, can_id: int, data: bytes) -> None:
-        self._network.send_message(can_id, data)
+        """A frame the drives produce themselves (TPDO, heartbeat): what canopen's
+        Network.send_message does for an 11-bit id, without its per-frame checks (no Notifier)."""
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+        with self._send_lock:
+            self._bus.send(msg)
+
+    def _invalidate_routes(self) -> None:
+        self._routes_valid = False
 
     def _routes(self) -> dict[int, tuple[_Drive, _Pdo]]:
-        if not self._routes_valid or any(d.pdo_dirty for d in self._drives):
-            routes: dict[int, tuple[_Drive, _Pdo]] = {}
+        """RPDO COB-ID -> (drive, PDO), rebuilt (compiling dirty drives) after any PDO change."""
+        if not self._routes_valid:
             for drive in self._drives:
                 if drive.pdo_dirty:
                     drive.compile_pdos()
+            routes: dict[int, tuple[_Drive, _Pdo]] = {}
+            for drive in self._drives:
                 for pdo in drive.rpdos:
                     if pdo.enabled:
                         routes[pdo.cob_id] = (drive, pdo)
@@ -526,12 +624,19 @@ class Cia402DeviceGroup:
         self._routes_valid = False
 
     def on_sync(self, now: float) -> None:
-        """Send the TPDOs sampled from set_state's state, then apply the latched RPDOs."""
+        """Send the TPDOs sampled from set_state's state, then apply the latched RPDOs.
+
+        Every drive's TPDOs go out first (in drive order, as before), then every drive applies
+        its latched RPDOs: a drive's TPDOs never depend on another drive, so the frames and the
+        drives' states are those of one drive after the other, but the last TPDO leaves sooner.
+        """
         if self._closed:
             return
         self._routes()
-        for drive in self._drives:
-            drive.on_sync(self._send)
+        send = self._send
+        synced = [drive for drive in self._drives if drive.sample_tpdos(send)]
+        for drive in synced:
+            drive.apply_latched()
 
     def poll(self, now: float) -> float:
         """Heartbeat production, RPDO and heartbeat-consumer watchdogs; next poll time."""
