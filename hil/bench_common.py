@@ -62,7 +62,8 @@ def _read(path: str) -> str:
 
 def config_variant(src: str | Path, dest_dir: str | Path, *, name: str, rate_hz: float | None = None,
                    telemetry: bool | None = None, recording: bool | None = None,
-                   bus: Mapping[str, Any] | None = None, controller: str | None = None) -> str:
+                   bus: Mapping[str, Any] | None = None, controller: str | None = None,
+                   io_schedule: str | None = None) -> str:
     """A copy of a service config with a few fields changed, written under dest_dir.
 
     Paths in the original are relative to its directory, so they are made absolute first; the
@@ -82,6 +83,8 @@ def config_variant(src: str | Path, dest_dir: str | Path, *, name: str, rate_hz:
         data.setdefault("controller", {})["rate_hz"] = float(rate_hz)
     if controller is not None:  # the scenario's gains belong to its own controller: start from defaults
         data.setdefault("controller", {})["name"] = controller
+    if io_schedule is not None:
+        data.setdefault("controller", {})["io_schedule"] = io_schedule
     if telemetry is not None:
         tel["enabled"] = telemetry
     if recording is not None:

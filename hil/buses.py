@@ -91,12 +91,17 @@ def mit_flavour(group: BusGroup) -> Any:
     return flavours.pop()
 
 
-def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any) -> Any:
-    """The host side (drivers.base.CyclicBus) of one bus group."""
+def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any, *, io_schedule: str = "sequential") -> Any:
+    """The host side (drivers.base.CyclicBus) of one bus group.
+
+    CiA 402 under the sequential schedule runs pipelined (SYNC right after the commands, its
+    TPDOs read at the next cycle's start); under the overlapped one the SYNC opens the cycle.
+    """
     if group.protocol == "cia402":
         from drivers.cia402.drive import Cia402Bus
 
-        return Cia402Bus(bus, cia402_joints(group), name=group.bus.name, frame_sink=frame_sink, pipelined=True)
+        return Cia402Bus(bus, cia402_joints(group), name=group.bus.name, frame_sink=frame_sink,
+                         pipelined=io_schedule == "sequential")
     from drivers.mit.drive import MitBus
 
     return MitBus(bus, mit_motors(group), name=group.bus.name, frame_sink=frame_sink, fd=group.bus.fd,

@@ -54,11 +54,23 @@ class JointConfig:
     abort_connection_option: int = 1  # 0x6007: reaction to a lost host (0 none, 1 fault, 2 disable, 3 quick stop)
 
 
+IO_SCHEDULES = ("sequential", "overlapped")
+#: overlapped leaves the rest of the period to the compute that follows the collect
+DEFAULT_COLLECT_WINDOW = {"sequential": 0.9, "overlapped": 0.8}
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     name: str = "ismc"
     rate_hz: float = 1000.0
     params: dict[str, Any] = field(default_factory=dict)
+    #: "sequential": read feedback, compute, send (one period from sample to actuation);
+    #: "overlapped": the command computed in a cycle goes out in the next one (CiA 402: right
+    #: after the SYNC; MIT: right after the replies are read), so the compute overlaps the wire,
+    #: at one period more of delay
+    io_schedule: str = "sequential"
+    #: share of the period the loop waits for feedback, from the cycle's start (realtime)
+    collect_window: float = 0.9
 
 
 @dataclass(frozen=True)
@@ -164,6 +176,8 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
         name=name,
         rate_hz=ctrl_t.number("rate_hz", scenario.rate_hz, lo=1.0, hi=20000.0),
         params={**inherited, **ctrl_t.table("params").data},
+        io_schedule=(schedule := ctrl_t.string("io_schedule", "sequential", choices=IO_SCHEDULES)),
+        collect_window=ctrl_t.number("collect_window", DEFAULT_COLLECT_WINDOW[schedule], lo=0.05, hi=1.0),
     )
     ctrl_t.finish()
 

@@ -30,9 +30,10 @@ LOCKSTEP_RETRY_WAIT_S = 0.02
 #: lockstep: the wait once a frame has been lost in this run (a lossy bus, an injected fault)
 LOCKSTEP_LOSSY_WAIT_S = 0.1
 #: realtime: how long from the cycle's start the loop waits for feedback, as a share of the
-#: period. CiA 402 at 1 kHz needs 617 µs of wire time per cycle in sequence (3 RPDO, SYNC,
-#: 3 TPDO1) plus the host's path: when that chain runs longer than a period, waiting (the cycle
-#: overruns, is counted, and the schedule skips a slot) beats declaring the feedback lost.
+#: period (hil.config: [controller] collect_window). CiA 402 at 1 kHz needs 617 µs of wire time
+#: per cycle in sequence (3 RPDO, SYNC, 3 TPDO1) plus the host's path: when that chain runs
+#: longer than a period, waiting (the cycle overruns, is counted, and the schedule skips a slot)
+#: beats declaring the feedback lost.
 COLLECT_WINDOW = 0.9
 
 
@@ -66,7 +67,7 @@ class ControlLoop:
                  supervisor: Supervisor, pacer: Pacer, sink: Any, frames: FrameBuffer, n_joints: int,
                  collect_timeout_s: float, lockstep: bool,
                  progress: Callable[[int, int], None] | None = None, soft_start_s: float = 0.0,
-                 remote: Any = None) -> None:
+                 remote: Any = None, overlapped: bool = False, collect_window: float = COLLECT_WINDOW) -> None:
         self.buses = list(buses)
         self.map = joint_map
         self.controller = controller
@@ -82,6 +83,11 @@ class ControlLoop:
         self.soft_start_s = soft_start_s
         self._emcy_seen = 0
         self.remote = remote  # hil.remote.RemoteControl: authenticated commands, applied between cycles
+        # overlapped: the command computed in a cycle is sent in the next one (CiA 402: right
+        # after its SYNC; MIT: right after its replies are read), so the compute overlaps the
+        # wire, at one period more of delay
+        self.overlapped = overlapped
+        self.collect_window = collect_window
         self.q_start: np.ndarray | None = None
         self.stop_requested = False
         # preallocated per-cycle buffers: nothing below allocates per cycle but numpy temporaries
@@ -140,9 +146,12 @@ class ControlLoop:
                     "node_id": st.node_id, "lifecycle": st.lifecycle.name, "state": st.state,
                     "fault": st.fault, "fault_text": st.fault_text, "error_code": st.last_error_code}, stamp)
 
-    def _send(self, tau: np.ndarray) -> None:
+    def _send(self, tau: np.ndarray, early: bool | None = None) -> None:
+        """Send each bus its joints' torques; early=True/False: only the buses whose overlapped
+        commands go out before/after their feedback is read (CyclicBus.commands_before_feedback)."""
         for bus, (_, _, _, ix) in zip(self.buses, self._parts):
-            bus.send_torques(tau[ix])
+            if early is None or getattr(bus, "commands_before_feedback", False) == early:
+                bus.send_torques(tau[ix])
 
     def run(self, n_cycles: int | None) -> LoopResult:
         """Run until n_cycles (None: until stopped), a stop request or a supervisor stop."""
@@ -183,6 +192,8 @@ class ControlLoop:
             self.frames.reset(seq)  # frames carry the record's seq, like everything recorded
             for bus in self.buses:
                 bus.begin_cycle()
+            if self.overlapped:
+                self._send(self.tau_cmd, early=True)
             # lockstep waits for the plant (determinism), but not again and again for a frame
             # that did not come last cycle: a dead drive must not stall the loop
             if self.lockstep:
@@ -193,11 +204,13 @@ class ControlLoop:
                 # the replies need their wire time after the SYNC went out, wherever in the period
                 # that was: a late cycle overruns (counted; the next deadline is then skipped)
                 # rather than running on feedback it did not wait for
-                io_deadline = t_io0 / 1e9 + COLLECT_WINDOW * dt
+                io_deadline = t_io0 / 1e9 + self.collect_window * dt
             missing = 0
             for bus in self.buses:
                 missing += bus.collect(io_deadline)
             missing_before = missing
+            if self.overlapped:
+                self._send(self.tau_cmd, early=False)
             self._gather()
             self._check_drives(k)
             t_c0 = time.monotonic_ns()
@@ -229,8 +242,11 @@ class ControlLoop:
             if reason is not StopReason.NONE or self.supervisor.reason is not StopReason.NONE:
                 self.tau_cmd[:] = 0.0
                 flags |= FLAG_STOPPING
+                if self.overlapped:  # the zero command goes out now, not at the next cycle's start
+                    self._send(self.tau_cmd)
             t_c1 = time.monotonic_ns()
-            self._send(self.tau_cmd)
+            if not self.overlapped:
+                self._send(self.tau_cmd)
             t_end = time.monotonic_ns()
             compute_ns = t_c1 - t_c0
             io_ns = (t_c0 - t_io0) + (t_end - t_c1)

@@ -162,7 +162,8 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
         for g in groups:
             bus = open_bus(g.bus)
             buses.append(bus)
-            cyclic.append(host_cyclic_bus(g, bus, FrameCollector(g.bus_index, frames)))
+            cyclic.append(host_cyclic_bus(g, bus, FrameCollector(g.bus_index, frames),
+                                         io_schedule=cfg.controller.io_schedule))
         sink.submit_event("info", "start", f"starting {len(cyclic)} bus(es), {len(cfg.joints)} joints, "
                    f"{cfg.controller.name} at {rate:g} Hz, clock {opts.clock}", time.time_ns())
         if remote is not None and cfg.commands.wait_for_enable and not remote.wait_for_enable(None):
@@ -177,7 +178,9 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                            reference=reference, supervisor=make_supervisor(cfg, injected), pacer=make_pacer(opts.clock, 1.0 / rate),
                            sink=sink, frames=frames, n_joints=len(cfg.joints),
                            collect_timeout_s=LOCKSTEP_COLLECT_TIMEOUT_S, lockstep=opts.clock == "lockstep",
-                           progress=opts.progress, soft_start_s=cfg.safety.soft_start_s, remote=remote)
+                           progress=opts.progress, soft_start_s=cfg.safety.soft_start_s, remote=remote,
+                           overlapped=cfg.controller.io_schedule == "overlapped",
+                           collect_window=cfg.controller.collect_window)
         try:
             for c in cyclic:
                 c.start()

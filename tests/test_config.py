@@ -45,6 +45,8 @@ def test_shipped_config_loads() -> None:
     ("decimation = 10", "decimation = 0", "telemetry.decimation", ">= 1"),
     ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["localhost"]', "telemetry.listen", "not a Zenoh endpoint"),
     ('name = "arm3dof"', 'name = "arm 3dof"', "robot.name", "Zenoh key chunk"),
+    ("rate_hz = 1000.0", 'rate_hz = 1000.0\nio_schedule = "pipelined"', "controller.io_schedule", "sequential, overlapped"),
+    ("rate_hz = 1000.0", "rate_hz = 1000.0\ncollect_window = 1.5", "controller.collect_window", "<= 1.0"),
 ])
 def test_bad_field_is_named(tmp_path: Path, old: str, new: str, field: str, words: str) -> None:
     assert old in BASE, old
@@ -99,3 +101,10 @@ def test_drive_watchdogs_come_from_the_config(tmp_path: Path) -> None:
     assert joints[1].rpdo_watchdog_ms == 100  # the default where the file says nothing
     with pytest.raises(ConfigError, match=r"joint\[0\]\.abort_connection_option: must be <= 3"):
         load_config(write(tmp_path, BASE.replace("abort_connection_option = 1 ", "abort_connection_option = 7 ", 1)))
+
+
+def test_io_schedule_defaults_and_its_own_collect_window(tmp_path: Path) -> None:
+    assert load_config(CONFIGS / "arm3dof.toml").controller.io_schedule == "sequential"
+    assert load_config(CONFIGS / "arm3dof.toml").controller.collect_window == 0.9
+    cfg = load_config(write(tmp_path, BASE.replace("rate_hz = 1000.0", 'rate_hz = 1000.0\nio_schedule = "overlapped"', 1)))
+    assert (cfg.controller.io_schedule, cfg.controller.collect_window) == ("overlapped", 0.8)

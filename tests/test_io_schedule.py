@@ -1,0 +1,102 @@
+"""The loop's I/O schedules end to end (real hub, plant and controller processes, lockstep):
+which cycle's command each frame on the wire carries, and in which order the frames go out.
+
+sequential: the command computed in cycle k goes out in cycle k. overlapped: it goes out in
+cycle k + 1 (CiA 402 right after that cycle's SYNC, MIT right after its replies are read), so
+the compute overlaps the wire. The recorded frames are decoded with the drivers' own codecs
+and matched against the recorded tau_cmd, shifted by 0 and by 1 cycle: only the right shift
+explains the wire, code for code.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.cia402.codec import decode_rpdo1, torque_permille
+from drivers.mit.codec import T_BITS, float_to_uint
+from hil.bench_common import config_variant
+from hil.buses import cia402_joints, group_joints, mit_motors
+from hil.config import load_config
+from hil.readback import read_recording
+from tests.conftest import CONFIGS, REPO
+
+DURATION_S = 1.0
+RPDO1_IDS = (0x201, 0x202, 0x203)
+
+
+def run_demo(tmp_path: Path, config: Path, schedule: str) -> tuple[dict, object]:
+    variant = config_variant(config, tmp_path, name=f"{config.stem}_{schedule}", io_schedule=schedule)
+    summary = tmp_path / f"{schedule}.json"
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--config", variant, "--duration", str(DURATION_S),
+                           "--clock", "lockstep", "--out", str(tmp_path / schedule), "--json", str(summary),
+                           "--zenoh-listen", "tcp/127.0.0.1:0"], cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(summary.read_text())
+    return result, read_recording(result["recording"])
+
+
+def wire_codes(rec, ids: tuple[int, ...], decode) -> np.ndarray:
+    """(cycles, joints): the torque code each cycle's command frame carries (-1 where none)."""
+    n = rec.cycles.size
+    out = np.full((n, len(ids)), -1, dtype=np.int64)
+    for row in rec.frames[rec.frames["tx"] == 1]:
+        cid = int(row["can_id"])
+        if cid in ids and 0 <= int(row["cycle"]) < n:
+            out[int(row["cycle"]), ids.index(cid)] = decode(bytes(row["data"][: int(row["dlc"])]), cid)
+    return out
+
+
+def matching(wire: np.ndarray, expected: np.ndarray, shift: int) -> float:
+    """Share of cycles (after the first two) whose frames carry exactly tau_cmd[k - shift]'s code."""
+    w, e = wire[shift + 2:], expected[2: expected.shape[0] - shift]
+    return float(np.mean(np.all(w == e, axis=1)))
+
+
+def tx_order(rec, cycle: int) -> list[int | str]:
+    """The ids of one cycle's frames in the order the host handled them; "rx" for a received one."""
+    f = rec.frames[rec.frames["cycle"] == cycle]
+    return [int(c) if t else "rx" for c, t in zip(f["can_id"], f["tx"])]
+
+
+@pytest.mark.parametrize("schedule,shift", [("sequential", 0), ("overlapped", 1)])
+def test_cia402_commands_go_out_in_the_cycle_the_schedule_says(tmp_path: Path, schedule: str, shift: int) -> None:
+    result, rec = run_demo(tmp_path, CONFIGS / "arm3dof.toml", schedule)
+    assert result["loop"]["missing_frames"] == 0
+    joints = cia402_joints(group_joints(load_config(CONFIGS / "arm3dof.toml"))[0])
+    wire = wire_codes(rec, RPDO1_IDS, lambda data, cid: decode_rpdo1(cid, data).torque_permille)
+    expected = np.array([[torque_permille(float(t), j.scaling, j.max_torque_permille) for t, j in zip(row, joints)]
+                         for row in rec.cycles["tau_cmd"]])
+    # the torque changes by less than a code from one cycle to the next: most cycles still differ
+    right, wrong = matching(wire, expected, shift), matching(wire, expected, 1 - shift)
+    assert right > 0.99 and wrong < 0.5, (right, wrong)
+    order = tx_order(rec, 500)
+    if schedule == "overlapped":  # the cycle opens with SYNC and the RPDOs right behind it
+        assert order[:4] == [0x80, *RPDO1_IDS], order
+    else:  # pipelined: last cycle's TPDOs are read first, the RPDOs and SYNC close the cycle
+        assert order[-4:] == [*RPDO1_IDS, 0x80], order
+
+
+@pytest.mark.parametrize("schedule,shift", [("sequential", 0), ("overlapped", 1)])
+def test_mit_commands_go_out_in_the_cycle_the_schedule_says(tmp_path: Path, schedule: str, shift: int) -> None:
+    config = CONFIGS / "arm3dof_mit.toml"
+    cfg = load_config(config)
+    ids = tuple(j.node_id for j in cfg.joints)
+    result, rec = run_demo(tmp_path, config, schedule)
+    assert result["loop"]["missing_frames"] == 0
+    motors = mit_motors(group_joints(cfg)[0])
+
+    def code(tau: float, m) -> int:
+        r = m.ranges
+        return float_to_uint(min(max(m.motor_torque(tau), r.t_min), r.t_max), r.t_min, r.t_max, T_BITS)
+
+    wire = wire_codes(rec, ids, lambda data, cid: ((data[6] & 0x0F) << 8) | data[7])
+    expected = np.array([[code(float(t), m) for t, m in zip(row, motors)] for row in rec.cycles["tau_cmd"]])
+    right, wrong = matching(wire, expected, shift), matching(wire, expected, 1 - shift)
+    assert right > 0.99 and wrong < 0.5, (right, wrong)
+    order = tx_order(rec, 500)
+    assert order == ["rx"] * 3 + list(ids), order  # replies read, then the commands
