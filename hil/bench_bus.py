@@ -3,7 +3,10 @@
 The limit is physics: the sum of one cycle's frame times at the bitrate(s) (virtual_bus.timing,
 nominal stuffing as the hub models it) -- at 100 % load, no host latency. The achieved rate is
 found by bisection with short realtime runs; "sustains" = misses <= 0.1 %, no missing frame,
-and the run ended normally. Both are reported as achieved / limit.
+and the run ended normally. Both are reported as achieved / limit, for each I/O schedule
+(hil.config [controller] io_schedule): "sequential" has the host's compute inside the chain
+of frames every cycle, "overlapped" computes while the bus carries the frames (one period
+more of delay) -- only the latter can approach the wire's limit.
 """
 from __future__ import annotations
 
@@ -78,18 +81,22 @@ def sustains(loop: dict[str, Any]) -> bool:
             and loop["missing_frames"] <= MAX_MISS_RATE * loop["cycles"])
 
 
+SCHEDULES = ("sequential", "overlapped")
+
+
 def trial(config: str, root: Path, rate: float, *, duration_s: float, priority: int, cpu: int | None,
-          tag: str) -> dict[str, Any]:
+          tag: str, schedule: str = "sequential") -> dict[str, Any]:
     # the paper's ismc: at low rates ismc_plus's softer layer lets the scenario's initial-error
     # transient exceed the 10 rad/s velocity limit (VELOCITY_LIMIT would end the trial, not the bus)
-    variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate, controller=BENCH_CONTROLLER)
+    variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate, controller=BENCH_CONTROLLER,
+                             io_schedule=schedule)
     loop = loop_numbers(run_hil(variant, root / f"{tag}-{rate:.0f}", duration_s=duration_s, priority=priority, cpu=cpu))
     loop["sustained"] = sustains(loop)
     return loop
 
 
 def search_rate(config: str, root: Path, *, duration_s: float, steps: int, priority: int, cpu: int | None,
-                tag: str, log=print) -> dict[str, Any]:
+                tag: str, schedule: str = "sequential", log=print) -> dict[str, Any]:
     """Bisection between a rate that sustains and the wire's limit (which cannot be exceeded)."""
     cfg = load_config(config)
     limits = bus_limit(cfg)
@@ -97,7 +104,7 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
     trials: list[dict[str, Any]] = []
 
     def run(rate: float) -> bool:
-        t = trial(config, root, rate, duration_s=duration_s, priority=priority, cpu=cpu, tag=tag)
+        t = trial(config, root, rate, duration_s=duration_s, priority=priority, cpu=cpu, tag=tag, schedule=schedule)
         t["rate_hz"] = rate
         trials.append(t)
         log(f"    {tag}: {rate:7.0f} Hz ({rate / limit:5.1%} of the limit): "
@@ -120,13 +127,14 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
                 lo = mid
             else:
                 hi = mid
-    return {"config": config, "limit_hz": limit, "buses": limits, "achieved_hz": lo,
+    return {"config": config, "io_schedule": schedule, "limit_hz": limit, "buses": limits, "achieved_hz": lo,
             "achieved_over_limit": lo / limit, "resolution_hz": hi - lo, "trials": trials}
 
 
 def bench_bus(*, cases: tuple[str, ...] = tuple(CASES), duration_s: float = 3.0, steps: int = 4,
               two_bus: bool = True, two_bus_duration_s: float = 10.0, priority: int = DEFAULT_PRIORITY,
-              cpu: int | None = None, work_dir: str | None = None, log=print) -> dict[str, Any]:
+              cpu: int | None = None, work_dir: str | None = None, schedules: tuple[str, ...] = SCHEDULES,
+              log=print) -> dict[str, Any]:
     cpu = default_cpu() if cpu is None else cpu
     root = Path(work_dir or tempfile.mkdtemp(prefix="hil-bench-bus-"))
     root.mkdir(parents=True, exist_ok=True)
@@ -134,18 +142,27 @@ def bench_bus(*, cases: tuple[str, ...] = tuple(CASES), duration_s: float = 3.0,
                               "trial_duration_s": duration_s, "max_miss_rate": MAX_MISS_RATE, "cases": {}}
     for name in cases:
         config = str(CONFIG_DIR / CASES[name])
-        log(f"{name}: searching the highest sustained rate ({config})")
-        report["cases"][name] = search_rate(config, root, duration_s=duration_s, steps=steps, priority=priority,
-                                            cpu=cpu, tag=name, log=log)
+        per_schedule = {}
+        for schedule in schedules:
+            log(f"{name}, {schedule}: searching the highest sustained rate ({config})")
+            per_schedule[schedule] = search_rate(config, root, duration_s=duration_s, steps=steps, priority=priority,
+                                                 cpu=cpu, tag=f"{name}-{schedule}", schedule=schedule, log=log)
+        best = max(per_schedule.values(), key=lambda c: c["achieved_hz"])
+        report["cases"][name] = {**best, "schedules": per_schedule}
     if two_bus:
         config = str(CONFIG_DIR / TWO_BUS_CONFIG)
-        log(f"6-DOF over two buses at 1 kHz ({config}, {two_bus_duration_s:g} s)")
-        t = trial(config, root, 1000.0, duration_s=two_bus_duration_s, priority=priority, cpu=cpu, tag="arm6dof")
         limits = bus_limit(load_config(config))
-        report["two_bus_1khz"] = {"config": config, "loop": t, "buses": limits,
-                                  "load_at_1khz": {k: 1000.0 / v["limit_hz"] for k, v in limits.items()}}
-        log(f"    sustained {t['sustained']}: missed {t['missed']}/{t['cycles']}, missing frames "
-            f"{t['missing_frames']}, late p99 {t['late_us']['p99']} µs, compute p50 {t['compute_us']['p50']} µs")
+        report["two_bus_1khz"] = {"config": config, "buses": limits,
+                                  "load_at_1khz": {k: 1000.0 / v["limit_hz"] for k, v in limits.items()}, "schedules": {}}
+        for schedule in schedules:
+            log(f"6-DOF over two buses at 1 kHz, {schedule} ({config}, {two_bus_duration_s:g} s)")
+            t = trial(config, root, 1000.0, duration_s=two_bus_duration_s, priority=priority, cpu=cpu,
+                      tag=f"arm6dof-{schedule}", schedule=schedule)
+            report["two_bus_1khz"]["schedules"][schedule] = t
+            log(f"    sustained {t['sustained']}: missed {t['missed']}/{t['cycles']}, missing frames "
+                f"{t['missing_frames']}, late p99 {t['late_us']['p99']} µs, compute p50 {t['compute_us']['p50']} µs")
+        report["two_bus_1khz"]["loop"] = max(report["two_bus_1khz"]["schedules"].values(),
+                                             key=lambda t: (t["sustained"], -t["miss_rate"]))
     ratios = [c["achieved_over_limit"] for c in report["cases"].values()]
     report["min_achieved_over_limit"] = min(ratios) if ratios else None
     report["targets"] = {"achieved_over_limit>=0.95": {k: c["achieved_over_limit"] >= 0.95
@@ -154,16 +171,18 @@ def bench_bus(*, cases: tuple[str, ...] = tuple(CASES), duration_s: float = 3.0,
 
 
 def print_bus_report(rep: dict[str, Any], log=print) -> None:
-    for name, c in rep["cases"].items():
-        b = next(iter(c["buses"].values()))
-        log(f"{name:7s}: achieved {c['achieved_hz']:.0f} Hz / limit {c['limit_hz']:.0f} Hz = "
-            f"{c['achieved_over_limit']:.1%} (±{c['resolution_hz']:.0f} Hz); wire {b['us_per_cycle']:.0f} µs/cycle "
-            f"({b['bits_per_cycle']:.0f} bits)")
+    for name, case in rep["cases"].items():
+        for schedule, c in case["schedules"].items():
+            b = next(iter(c["buses"].values()))
+            log(f"{name:7s} {schedule:10s}: achieved {c['achieved_hz']:.0f} Hz / limit {c['limit_hz']:.0f} Hz = "
+                f"{c['achieved_over_limit']:.1%} (±{c['resolution_hz']:.0f} Hz); wire {b['us_per_cycle']:.0f} µs/cycle "
+                f"({b['bits_per_cycle']:.0f} bits)")
     if "two_bus_1khz" in rep:
         t = rep["two_bus_1khz"]
         loads = ", ".join(f"{k} {v:.0%}" for k, v in t["load_at_1khz"].items())
-        log(f"6-DOF, 2 buses, 1 kHz: sustained {t['loop']['sustained']} (missed {t['loop']['missed']}/"
-            f"{t['loop']['cycles']}, missing frames {t['loop']['missing_frames']}); wire load {loads}")
+        for schedule, loop in t["schedules"].items():
+            log(f"6-DOF, 2 buses, 1 kHz, {schedule}: sustained {loop['sustained']} (missed {loop['missed']}/"
+                f"{loop['cycles']}, missing frames {loop['missing_frames']}); wire load {loads}")
 
 
 def register_bus(sub: argparse._SubParsersAction) -> None:
@@ -176,6 +195,8 @@ def register_bus(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--priority", type=int, default=DEFAULT_PRIORITY, help="SCHED_FIFO priority of the loop (default %(default)s)")
     p.add_argument("--cpu", type=int, default=None, help="CPU of the loop (default: the last one)")
     p.add_argument("--work-dir", help="keep configs and run directories here (default: a temp dir)")
+    p.add_argument("--schedule", action="append", choices=SCHEDULES,
+                   help="only these I/O schedules (repeatable; default both)")
     p.add_argument("--json", help="write the report here")
     p.set_defaults(func=_cmd_bus)
 
@@ -183,7 +204,7 @@ def register_bus(sub: argparse._SubParsersAction) -> None:
 def _cmd_bus(args: argparse.Namespace) -> int:
     rep = bench_bus(cases=tuple(args.case or CASES), duration_s=args.duration, steps=args.steps,
                     two_bus=not args.no_two_bus, two_bus_duration_s=args.two_bus_duration, priority=args.priority,
-                    cpu=args.cpu, work_dir=args.work_dir)
+                    cpu=args.cpu, work_dir=args.work_dir, schedules=tuple(args.schedule or SCHEDULES))
     print_bus_report(rep)
     write_json(args.json, rep)
     return 0

@@ -85,10 +85,11 @@ def test_bench_loop_writes_the_report(tmp_path: Path) -> None:
 def test_bench_bus_writes_the_report(tmp_path: Path) -> None:
     out = tmp_path / "bus.json"
     code = main(["bench", "bus", "--case", "mit", "--steps", "0", "--duration", "1", "--no-two-bus", "--priority", "0",
-                 "--work-dir", str(tmp_path / "w"), "--json", str(out)])
+                 "--schedule", "overlapped", "--work-dir", str(tmp_path / "w"), "--json", str(out)])
     assert code == 0
     rep = json.loads(out.read_text())
     case = rep["cases"]["mit"]
     assert {"achieved_hz", "limit_hz", "achieved_over_limit", "trials"} <= set(case)
     assert case["trials"] and all("sustained" in t for t in case["trials"])
     assert 0.0 <= case["achieved_over_limit"] <= 1.0
+    assert case["io_schedule"] == "overlapped" and set(case["schedules"]) == {"overlapped"}
