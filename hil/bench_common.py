@@ -258,6 +258,7 @@ def loop_numbers(result: Mapping[str, Any]) -> dict[str, Any]:
         "missing_frames": int(loop.get("missing_frames", 0)),
         "compute_us": {"p50": loop.get("compute_us_p50"), "p99": loop.get("compute_us_p99")},
         "io_us": {"p50": loop.get("io_us_p50"), "p99": loop.get("io_us_p99")},
+        "busy_us": {"p50": loop.get("busy_us_p50"), "p99": loop.get("busy_us_p99"), "p999": loop.get("busy_us_p999")},
         "exit_code": result.get("exit_code"), "stop_reason": result.get("stop_reason"),
         "bus_load": result.get("bus", {}).get("loads"),
     }

@@ -84,10 +84,14 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
             f"missing frames {r['missing_frames']}; cyclictest {_fmt(ct) if 'p99' in ct else ct or '-'}; "
             f"p99 ratio {_num(r['p99_ratio_to_cyclictest'])}")
     on, off = _pool(runs["on"]), _pool(runs["off"])
-    # a relative cost of two sub-microsecond p99s is noise: undefined then (the p99.9 still says)
-    cost = [ratio(a["late_us"]["p99"], b["late_us"]["p99"]) if max(a["late_us"]["p99"] or 0, b["late_us"]["p99"] or 0) >= 1
-            else None for a, b in zip(runs["on"], runs["off"])]
-    cost_tail = [ratio(a["late_us"]["p999"], b["late_us"]["p999"]) for a, b in zip(runs["on"], runs["off"])]
+    # the cost on p99 of the loop's whole work per cycle (wake-up to the end of the hand-off to
+    # the sink): what telemetry + recording add to the loop. The wake lateness is reported too,
+    # but with the hybrid wait its p99 is often 0 µs in both, and a ratio of two zeros says nothing.
+    pairs = list(zip(runs["on"], runs["off"]))
+    cost = [ratio(a["busy_us"]["p99"], b["busy_us"]["p99"]) for a, b in pairs]
+    cost_tail = [ratio(a["busy_us"]["p999"], b["busy_us"]["p999"]) for a, b in pairs]
+    late_cost = [ratio(a["late_us"]["p99"], b["late_us"]["p99"]) for a, b in pairs
+                 if max(a["late_us"]["p99"] or 0, b["late_us"]["p99"] or 0) >= 1]
     report = {
         "bench": "loop", "machine": machine_info(), "rate_hz": rate_hz, "duration_s": duration_s,
         "repeat": repeat, "priority": priority, "cpu": cpu, "config": config,
@@ -96,6 +100,7 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
         "miss_rate": on["miss_rate"],
         "telemetry_recording_p99_cost": _median([c - 1.0 for c in cost if c is not None]),
         "telemetry_recording_p999_cost": _median([c - 1.0 for c in cost_tail if c is not None]),
+        "telemetry_recording_late_p99_cost": _median([c - 1.0 for c in late_cost if c is not None]),
         "on": on, "off": off, "runs": runs,
         "targets": {
             "p99_ratio_to_cyclictest<=2": _le(on["p99_ratio_to_cyclictest"], 2.0),
@@ -120,6 +125,8 @@ def _pool(runs: list[dict[str, Any]]) -> dict[str, Any]:
     out["compute_us_p99"] = _spread(series(lambda r: r["compute_us"]["p99"]))
     out["io_us_p50"] = _spread(series(lambda r: r["io_us"]["p50"]))
     out["io_us_p99"] = _spread(series(lambda r: r["io_us"]["p99"]))
+    out["busy_us_p50"] = _spread(series(lambda r: r["busy_us"]["p50"]))
+    out["busy_us_p99"] = _spread(series(lambda r: r["busy_us"]["p99"]))
     out["missed"] = sum(r["missed"] for r in runs)
     out["cycles"] = sum(r["cycles"] for r in runs)
     out["missing_frames"] = sum(r["missing_frames"] for r in runs)
@@ -163,9 +170,12 @@ def print_loop_report(rep: dict[str, Any], log=print) -> None:
             return "-" if not v else f"{v['median']:.0f} [{v['min']:.0f}..{v['max']:.0f}]"
         log(f"telemetry+recording {which}: late p50 {med('late_us_p50')}, p99 {med('late_us_p99')}, "
             f"p99.9 {med('late_us_p999')}, max {med('late_us_max')} µs; misses {p['missed']}/{p['cycles']}; "
-            f"compute p50 {med('compute_us_p50')} µs, I/O p50 {med('io_us_p50')} µs; "
+            f"compute p50 {med('compute_us_p50')} µs, I/O p50 {med('io_us_p50')} µs, "
+            f"cycle work p99 {med('busy_us_p99')} µs; "
             f"cyclictest p99 {med('cyclictest_us_p99')} µs; p99 ratio {_num(p['p99_ratio_to_cyclictest'])}")
-    log(f"telemetry+recording p99 cost: {_num(rep['telemetry_recording_p99_cost'])}; targets: {rep['targets']}")
+    log(f"telemetry+recording cost on the cycle work's p99: {_num(rep['telemetry_recording_p99_cost'])} "
+        f"(p99.9 {_num(rep['telemetry_recording_p999_cost'])}, wake lateness p99 "
+        f"{_num(rep['telemetry_recording_late_p99_cost'])}); targets: {rep['targets']}")
 
 
 def register_loop(sub: argparse._SubParsersAction) -> None:

@@ -52,6 +52,9 @@ class LoopResult:
     late: LatencyHistogram = field(default_factory=LatencyHistogram)
     compute: LatencyHistogram = field(default_factory=LatencyHistogram)
     io: LatencyHistogram = field(default_factory=LatencyHistogram)
+    #: wake-up to the end of the cycle's hand-off (record + frames to the sink, remote
+    #: commands): the loop's whole work per cycle, what telemetry and recording can add to
+    busy: LatencyHistogram = field(default_factory=LatencyHistogram)
     stop_reason: StopReason = StopReason.NONE
     stop_detail: str = ""
     interrupted: bool = False
@@ -276,6 +279,7 @@ class ControlLoop:
             self.frames.flush()
             if self.remote is not None:
                 self.remote.apply_pending(self, rec["stamp_ns"])
+            res.busy.add(time.monotonic_ns() - t_io0)
             res.late.add(late)
             res.compute.add(compute_ns)
             res.io.add(io_ns)
