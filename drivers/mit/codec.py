@@ -19,9 +19,11 @@ to 2047 and decodes to −0.0044 N·m; p = 0 on ±12.5 rad decodes to −0.00019
 """
 from __future__ import annotations
 
+import bisect
 import enum
 import math
 import struct
+import threading
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -32,11 +34,12 @@ REPLY_DLCS = (6, 8)
 P_BITS, V_BITS, KP_BITS, KD_BITS, T_BITS = 16, 12, 12, 12, 12
 
 _F32 = struct.Struct("<f")
+_F32_PACK, _F32_UNPACK = _F32.pack, _F32.unpack
 
 
 def _f32(x: float) -> float:
     """Round a double to the nearest float32 (double-then-round is exact for + - * /)."""
-    return _F32.unpack(_F32.pack(x))[0]
+    return _F32_UNPACK(_F32_PACK(x))[0]
 
 
 class MitEncodeError(DriveError, ValueError):
@@ -97,6 +100,179 @@ def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:
     """Katz ``uint_to_float``: ``u * (hi - lo) / ((1<<bits)-1) + lo`` in float32."""
     span = _f32(_f32(hi) - _f32(lo))
     return _f32(_f32(_f32(float(u) * span) / float((1 << bits) - 1)) + _f32(lo))
+
+
+# ----------------------------------------------------------------------------- precomputed fields
+
+_F32_U32 = struct.Struct("<I")
+_INF = math.inf
+
+
+def _ord32(v: float) -> int:
+    """Order-preserving integer of a float32 value (-0.0 and +0.0 both map to 0)."""
+    b = _F32_U32.unpack(_F32.pack(v))[0]
+    return b if b < 0x80000000 else -(b & 0x7FFFFFFF)
+
+
+def _from_ord32(o: int) -> float:
+    return _F32.unpack(_F32_U32.pack(o if o >= 0 else (-o) | 0x80000000))[0]
+
+
+class FieldCodec:
+    """``float_to_uint`` / ``uint_to_float`` of one field (lo, hi, bits), precomputed.
+
+    Bit-identical to the two functions by construction:
+
+    - ``decode_table[u]`` is ``uint_to_float(u, lo, hi, bits)`` for every code u (built with it).
+    - ``float_to_uint`` is monotone non-decreasing in x (float32 rounding, subtracting a
+      constant, multiplying and dividing by positive constants and truncation all are), so it
+      is fully described by ``thresholds[c]``: the smallest double in [lo, hi] that encodes to
+      a code >= c. Each threshold is checked with ``float_to_uint`` itself at the threshold and
+      at the next double below it; then ``bisect_right(thresholds, x) - 1`` is
+      ``float_to_uint(x)`` for every x in [lo, hi]. Thresholds are built on request
+      (``with_thresholds``) for fields of at most ``THRESHOLD_MAX_BITS`` bits (build time);
+      otherwise ``encode`` runs the firmware arithmetic with its constant sub-expressions
+      (float32 lo and span) computed once.
+    """
+
+    THRESHOLD_MAX_BITS = 12
+
+    __slots__ = ("lo", "hi", "bits", "max_code", "decode_table", "thresholds", "_lo32", "_span", "_scale")
+
+    def __init__(self, lo: float, hi: float, bits: int) -> None:
+        self.lo, self.hi, self.bits = lo, hi, bits
+        self.max_code = (1 << bits) - 1
+        self._lo32 = _f32(lo)
+        self._span = _f32(_f32(hi) - self._lo32)  # float_to_uint's and uint_to_float's span
+        self._scale = float(self.max_code)
+        if not self._span > 0.0:
+            raise ValueError(f"FieldCodec: [{lo!r}, {hi!r}] is empty in float32")
+        self.decode_table: tuple[float, ...] = tuple(uint_to_float(u, lo, hi, bits) for u in range(1 << bits))
+        self.thresholds: list[float] | None = None
+
+    def with_thresholds(self) -> FieldCodec:
+        """Build the encode thresholds (once; ~50 ms for 12 bits, not done for wider fields)."""
+        if self.thresholds is None and self.bits <= self.THRESHOLD_MAX_BITS:
+            self.thresholds = self._build_thresholds()
+        return self
+
+    def _code32(self, v: float) -> int:
+        """float_to_uint's arithmetic for a float32 value v (no range check)."""
+        return min(int(_f32(_f32(_f32(v - self._lo32) * self._scale) / self._span)), self.max_code)
+
+    def _build_thresholds(self) -> list[float] | None:
+        lo, hi, bits, top = self.lo, self.hi, self.bits, self.max_code
+        o_lo, o_hi = _ord32(_f32(lo)), _ord32(_f32(hi))
+        code = self._code32
+        out = [-_INF]
+        prev_o = o_lo
+        for c in range(1, top + 1):
+            if code(_from_ord32(o_hi)) < c:  # never reached: larger codes neither
+                out.extend([_INF] * (top + 1 - c))
+                break
+            # smallest float32 (as ordinal) v in [o_lo, o_hi] with code(v) >= c, bracketed near
+            # the linear estimate, else between the previous threshold and the top
+            est = lo + c * (hi - lo) / top
+            o_e = _ord32(_f32(min(max(est, lo), hi)))
+            a, b = max(prev_o, o_e - 16) - 1, min(o_hi, o_e + 16)
+            if not (a < prev_o or code(_from_ord32(a)) < c) or code(_from_ord32(b)) < c:
+                a, b = prev_o - 1, o_hi
+            while b - a > 1:  # invariant: code(a) < c (or a below the range), code(b) >= c
+                mid = (a + b) // 2
+                if code(_from_ord32(mid)) >= c:
+                    b = mid
+                else:
+                    a = mid
+            prev_o = b
+            if b <= o_lo:
+                out.append(-_INF)
+                continue
+            v, below = _from_ord32(b), _from_ord32(b - 1)
+            t = (below + v) / 2.0  # exact in double; doubles >= t round to >= v (ties: see below)
+            if _f32(t) < v:
+                t = math.nextafter(t, _INF)
+            out.append(t)
+        # the proof: check every threshold with float_to_uint itself (monotone, see class doc).
+        # Then for x in [lo, hi]: thresholds[c] <= x  <=>  float_to_uint(x) >= c, for every c.
+        f_lo, f_hi = float_to_uint(lo, lo, hi, bits), float_to_uint(hi, lo, hi, bits)
+        for c in range(1, top + 1):
+            t = out[c]
+            if t < out[c - 1]:
+                return None
+            if t <= lo:  # every x of the range reaches c
+                good = f_lo >= c
+            elif t > hi:  # no x of the range reaches c (+inf included)
+                good = f_hi < c
+            else:
+                good = float_to_uint(t, lo, hi, bits) >= c and float_to_uint(math.nextafter(t, -_INF), lo, hi, bits) < c
+            if not good:
+                return None
+        return out
+
+    def encode(self, x: float) -> int:
+        """``float_to_uint(x, lo, hi, bits)``, bit for bit (same ValueError outside [lo, hi])."""
+        if not self.lo <= x <= self.hi:
+            raise ValueError(f"float_to_uint: {x!r} outside [{self.lo!r}, {self.hi!r}] (clamp first)")
+        th = self.thresholds
+        if th is not None:
+            return bisect.bisect_right(th, x) - 1
+        return min(int(_f32(_f32(_f32(_f32(x) - self._lo32) * self._scale) / self._span)), self.max_code)
+
+    def decode(self, u: int) -> float:
+        """``uint_to_float(u, lo, hi, bits)`` for 0 <= u < 2**bits."""
+        return self.decode_table[u]
+
+
+class RangesCodec(NamedTuple):
+    """The five FieldCodecs of one MitRanges (see ``prepare``)."""
+
+    p: FieldCodec
+    v: FieldCodec
+    t: FieldCodec
+    kp: FieldCodec
+    kd: FieldCodec
+
+
+_FIELD_CACHE: dict[tuple[float, float, int], FieldCodec] = {}
+_PREPARED: dict[MitRanges, RangesCodec] = {}
+_CACHE_LOCK = threading.Lock()
+_CACHE_MAX = 64
+
+
+def field_codec(lo: float, hi: float, bits: int) -> FieldCodec:
+    """The FieldCodec of (lo, hi, bits), built once per process (a 16-bit field takes ~0.1 s)."""
+    key = (lo, hi, bits)
+    fc = _FIELD_CACHE.get(key)
+    if fc is None:
+        with _CACHE_LOCK:
+            fc = _FIELD_CACHE.get(key)
+            if fc is None:
+                fc = FieldCodec(lo, hi, bits)
+                if len(_FIELD_CACHE) >= _CACHE_MAX:
+                    _FIELD_CACHE.pop(next(iter(_FIELD_CACHE)))
+                _FIELD_CACHE[key] = fc
+    return fc
+
+
+def prepare(ranges: MitRanges) -> RangesCodec:
+    """Precompute the decode tables of a motor's ranges (once per process; ~0.15 s).
+
+    Afterwards the frame functions of this module (``encode_command``, ``decode_command``,
+    ``encode_reply``, ``decode_reply``) use them for these ranges: same results, less CPU.
+    Drive objects prepare their motors' ranges when they are built.
+    """
+    rc = _PREPARED.get(ranges)
+    if rc is None:
+        r = ranges
+        rc = RangesCodec(
+            field_codec(r.p_min, r.p_max, P_BITS), field_codec(r.v_min, r.v_max, V_BITS),
+            field_codec(r.t_min, r.t_max, T_BITS), field_codec(r.kp_min, r.kp_max, KP_BITS),
+            field_codec(r.kd_min, r.kd_max, KD_BITS))
+        with _CACHE_LOCK:
+            if len(_PREPARED) >= _CACHE_MAX:
+                _PREPARED.pop(next(iter(_PREPARED)))
+            _PREPARED[ranges] = rc
+    return rc
 
 
 def _clamp(x: float, lo: float, hi: float, what: str) -> tuple[float, bool]:
@@ -219,6 +395,10 @@ def encode_command_checked(
         flags |= Clamped.KD
     if ct:
         flags |= Clamped.T
+    rc = _PREPARED.get(r)
+    if rc is not None:
+        data = pack_command_uints(rc.p.encode(p), rc.v.encode(v), rc.kp.encode(k_p), rc.kd.encode(k_d), rc.t.encode(t))
+        return data, flags
     data = pack_command_uints(
         float_to_uint(p, r.p_min, r.p_max, P_BITS),
         float_to_uint(v, r.v_min, r.v_max, V_BITS),
@@ -244,6 +424,10 @@ def decode_command(data: bytes | bytearray, ranges: MitRanges, *, can_id: int | 
         raise ProtocolDecodeError(f"MIT frame{_id_text(can_id)} is the special frame {kind.name}, not a command")
     p, v, kp, kd, t = unpack_command_uints(data)
     r = ranges
+    rc = _PREPARED.get(r)
+    if rc is not None:
+        return MitCommand(rc.p.decode_table[p], rc.v.decode_table[v], rc.kp.decode_table[kp], rc.kd.decode_table[kd],
+                          rc.t.decode_table[t])
     return MitCommand(
         uint_to_float(p, r.p_min, r.p_max, P_BITS),
         uint_to_float(v, r.v_min, r.v_max, V_BITS),
@@ -355,9 +539,15 @@ def encode_reply(
     if not 0 <= motor_id <= 0xFF:
         raise MitEncodeError(f"MIT reply motor_id 0x{motor_id:X} does not fit a byte")
     r = ranges
-    pu = float_to_uint(_clamp(p, r.p_min, r.p_max, "position")[0], r.p_min, r.p_max, P_BITS)
-    vu = float_to_uint(_clamp(v, r.v_min, r.v_max, "velocity")[0], r.v_min, r.v_max, V_BITS)
-    tu = float_to_uint(_clamp(t, r.t_min, r.t_max, "torque")[0], r.t_min, r.t_max, T_BITS)
+    rc = _PREPARED.get(r)
+    if rc is not None:
+        pu = rc.p.encode(_clamp(p, r.p_min, r.p_max, "position")[0])
+        vu = rc.v.encode(_clamp(v, r.v_min, r.v_max, "velocity")[0])
+        tu = rc.t.encode(_clamp(t, r.t_min, r.t_max, "torque")[0])
+    else:
+        pu = float_to_uint(_clamp(p, r.p_min, r.p_max, "position")[0], r.p_min, r.p_max, P_BITS)
+        vu = float_to_uint(_clamp(v, r.v_min, r.v_max, "velocity")[0], r.v_min, r.v_max, V_BITS)
+        tu = float_to_uint(_clamp(t, r.t_min, r.t_max, "torque")[0], r.t_min, r.t_max, T_BITS)
     if flavour is ReplyFlavour.DAMIAO:
         code = 0 if error is None else error
         if not 0 <= code <= 0xF:
@@ -397,9 +587,13 @@ def decode_reply(
     pu = (data[1] << 8) | data[2]
     vu = (data[3] << 4) | (data[4] >> 4)
     tu = ((data[4] & 0xF) << 8) | data[5]
-    position = uint_to_float(pu, r.p_min, r.p_max, P_BITS)
-    velocity = uint_to_float(vu, r.v_min, r.v_max, V_BITS)
-    torque = uint_to_float(tu, r.t_min, r.t_max, T_BITS)
+    rc = _PREPARED.get(r)
+    if rc is not None:
+        position, velocity, torque = rc.p.decode_table[pu], rc.v.decode_table[vu], rc.t.decode_table[tu]
+    else:
+        position = uint_to_float(pu, r.p_min, r.p_max, P_BITS)
+        velocity = uint_to_float(vu, r.v_min, r.v_max, V_BITS)
+        torque = uint_to_float(tu, r.t_min, r.t_max, T_BITS)
     if flavour is ReplyFlavour.DAMIAO:
         motor_id, error = data[0] & 0xF, data[0] >> 4
         if n == 8:
