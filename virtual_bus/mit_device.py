@@ -37,8 +37,9 @@ from drivers.mit.codec import (
     MitSpecial,
     ReplyFlavour,
     classify,
-    decode_command,
     encode_reply,
+    prepare,
+    unpack_command_uints,
 )
 from drivers.mit.models import MitMotor
 from virtual_bus.errors import VirtualBusError
@@ -122,6 +123,12 @@ class MitDeviceGroup:
         self.counters = MitDeviceCounters()
         self._bus = bus
         self._state = [_Motor() for _ in self.motors]
+        # Precomputed codec tables (bit-identical to the codec's functions): command decode by
+        # lookup, reply velocity/torque encode by threshold table (drivers.mit.codec.FieldCodec).
+        self._codecs = [prepare(m.ranges) for m in self.motors]
+        for rc in self._codecs:
+            rc.v.with_thresholds()
+            rc.t.with_thresholds()
         self._lock = threading.RLock()
         self._closed = False
 
@@ -150,13 +157,20 @@ class MitDeviceGroup:
                 return False
             c = self.counters
             c.frames_rx += 1
-            m, s = self.motors[i], self._state[i]
+            s = self._state[i]
+            data = msg.data
             try:
-                kind = classify(msg.data, can_id=msg.arbitration_id)
-                cmd = decode_command(msg.data, m.ranges, can_id=msg.arbitration_id) if kind is None else None
+                kind = classify(data, can_id=msg.arbitration_id)
             except ProtocolDecodeError:
                 c.malformed += 1
                 return False
+            if kind is None:  # decode_command, by table
+                p, v, kp, kd, t = unpack_command_uints(data)
+                rc = self._codecs[i]
+                cmd: MitCommand | None = MitCommand(rc.p.decode_table[p], rc.v.decode_table[v], rc.kp.decode_table[kp],
+                                                    rc.kd.decode_table[kd], rc.t.decode_table[t])
+            else:
+                cmd = None
             if cmd is None:
                 c.specials += 1
                 self._special(s, kind, now)

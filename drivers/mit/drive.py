@@ -25,15 +25,13 @@ import can
 import numpy as np
 
 from drivers.base import BusCounters, DriveLifecycle, DriveStatus, FrameSink
-from drivers.errors import DriveError, DriveFaultError, DriveTimeoutError, ProtocolDecodeError
+from drivers.errors import DriveError, DriveFaultError, DriveTimeoutError
 from drivers.mit.codec import (
     REPLY_DLCS,
-    T_BITS,
     MitSpecial,
     ReplyFlavour,
-    decode_reply,
     encode_command,
-    float_to_uint,
+    prepare,
     reply_error_is_fault,
     reply_error_text,
     special_frame,
@@ -91,9 +89,9 @@ class MitBus:
         self._route = {(m.master_id, (m.motor_id & 0xF) if damiao else m.motor_id): i for i, m in enumerate(self.motors)}
         self._master_ids = frozenset(m.master_id for m in self.motors)
         n = len(self.motors)
-        self._q = np.zeros(n)
-        self._dq = np.zeros(n)
-        self._tau = np.zeros(n)
+        self._q = [0.0] * n
+        self._dq = [0.0] * n
+        self._tau = [0.0] * n
         self._fresh = [True] * n
         self._n_missing = 0
         self._status = [DriveStatus(joint=m.name, node_id=m.motor_id) for m in self.motors]
@@ -102,8 +100,32 @@ class MitBus:
         # Pure-torque command template: bytes 0-5 and byte6's high nibble fixed (p=v=kp=kd=0),
         # only the 12 torque bits change per cycle.
         self._templates = [encode_command(0.0, 0.0, 0.0, 0.0, m.ranges.t_min, m.ranges) for m in self.motors]
+        # Per motor: the 6 fixed bytes, byte6's fixed high nibble and the torque encoder
+        # (float_to_uint by threshold table, bit-identical: drivers.mit.codec.FieldCodec).
+        self._tx = [(tpl[:6], tpl[6] & 0xF0, prepare(m.ranges).t.with_thresholds(), m.ranges.t_min, m.ranges.t_max)
+                    for tpl, m in zip(self._templates, self.motors)]
+        # Per motor: reply code -> joint-side value tables, i.e. m.joint_position(uint_to_float(u, ...))
+        # for every code u (built with those very functions, so decoding is a lookup).
+        self._rx = [self._joint_tables(m) for m in self.motors]
         for key in ("torque_clamped", "torque_nonfinite", "tx_errors", "late_replies"):
             self.counters.extra.setdefault(key, 0)
+
+    _JOINT_TABLES: dict[tuple[object, ...], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = {}
+
+    @classmethod
+    def _joint_tables(cls, m: MitMotor) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """(position, velocity, torque) joint-side tables indexed by reply code (shared per process)."""
+        key = (m.ranges, m.gear_ratio, m.direction)
+        tables = cls._JOINT_TABLES.get(key)
+        if tables is None:
+            rc = prepare(m.ranges)
+            tables = (tuple(m.joint_position(x) for x in rc.p.decode_table),
+                      tuple(m.joint_velocity(x) for x in rc.v.decode_table),
+                      tuple(m.joint_torque(x) for x in rc.t.decode_table))
+            if len(cls._JOINT_TABLES) >= 32:
+                cls._JOINT_TABLES.clear()
+            cls._JOINT_TABLES[key] = tables
+        return tables
 
     def _check_unique(self) -> None:
         seen_names: set[str] = set()
@@ -144,7 +166,10 @@ class MitBus:
         return True
 
     def _on_frame(self, msg: can.Message) -> None:
-        """Account for and decode one received frame; never raises for bad frames."""
+        """Account for and decode one received frame; never raises for bad frames.
+
+        Decodes as ``decode_reply`` + ``MitMotor.joint_*`` do, through the per-motor tables.
+        """
         c = self.counters
         c.frames_rx += 1
         if self._sink is not None:
@@ -152,40 +177,44 @@ class MitBus:
         if msg.is_error_frame:
             c.count_error_frame(msg)
             return
-        if msg.is_remote_frame or msg.is_extended_id or msg.arbitration_id not in self._master_ids:
+        can_id = msg.arbitration_id
+        if msg.is_remote_frame or msg.is_extended_id or can_id not in self._master_ids:
             c.unknown += 1
             return
         data = msg.data
-        if len(data) not in REPLY_DLCS:
+        n = len(data)
+        if n not in REPLY_DLCS:
             c.malformed += 1
             return
-        key = (data[0] & 0xF) if self.reply_flavour is ReplyFlavour.DAMIAO else data[0]
-        i = self._route.get((msg.arbitration_id, key))
+        b0 = data[0]
+        damiao = self.reply_flavour is ReplyFlavour.DAMIAO
+        i = self._route.get((can_id, b0 & 0xF if damiao else b0))
         if i is None:
             c.unknown += 1
             return
-        m = self.motors[i]
-        try:
-            reply = decode_reply(data, m.ranges, flavour=self.reply_flavour, can_id=msg.arbitration_id)
-        except ProtocolDecodeError:
-            c.malformed += 1
-            return
-        self._q[i] = m.joint_position(reply.position)
-        self._dq[i] = m.joint_velocity(reply.velocity)
-        self._tau[i] = m.joint_torque(reply.torque)
+        q_tab, dq_tab, tau_tab = self._rx[i]
+        b4 = data[4]
+        self._q[i] = q_tab[(data[1] << 8) | data[2]]
+        self._dq[i] = dq_tab[(data[3] << 4) | (b4 >> 4)]
+        self._tau[i] = tau_tab[((b4 & 0xF) << 8) | data[5]]
         if self._fresh[i]:
             c.extra["late_replies"] += 1  # a second reply for one command: an earlier one was late
         else:
             self._fresh[i] = True
             self._n_missing -= 1
+        if damiao:
+            error: int | None = b0 >> 4
+        elif n == 8:
+            error = data[7]
+        else:
+            return
         st = self._status[i]
-        if reply.error is not None:
-            st.last_error_code = reply.error
-            if reply_error_is_fault(reply.error, self.reply_flavour):
-                st.fault = True
-                st.fault_text = reply_error_text(reply.error, self.reply_flavour)
-                st.lifecycle = DriveLifecycle.FAULT
-                st.state = "FAULT"
+        st.last_error_code = error
+        if reply_error_is_fault(error, self.reply_flavour):
+            st.fault = True
+            st.fault_text = reply_error_text(error, self.reply_flavour)
+            st.lifecycle = DriveLifecycle.FAULT
+            st.state = "FAULT"
 
     def _expect_reply(self, i: int) -> None:
         if self._fresh[i]:
@@ -289,24 +318,30 @@ class MitBus:
         if len(torque) != len(self.motors):
             raise DriveError(f"MitBus {self.name}: {len(torque)} torques for {len(self.motors)} motors")
         extra = self.counters.extra
+        isfinite = math.isfinite
+        fd = self.fd
+        fresh = self._fresh
+        send = self._send
+        Message = can.Message
         for i, m in enumerate(self.motors):
             tau = float(torque[i])
-            if not math.isfinite(tau):
+            if not isfinite(tau):
                 extra["torque_nonfinite"] += 1
                 tau = 0.0
             t = m.motor_torque(tau)
-            r = m.ranges
-            if t < r.t_min:
-                t = r.t_min
+            head, nibble, enc, t_min, t_max = self._tx[i]
+            if t < t_min:
+                t = t_min
                 extra["torque_clamped"] += 1
-            elif t > r.t_max:
-                t = r.t_max
+            elif t > t_max:
+                t = t_max
                 extra["torque_clamped"] += 1
-            code = float_to_uint(t, r.t_min, r.t_max, T_BITS)
-            tpl = self._templates[i]
-            data = tpl[:6] + bytes(((tpl[6] & 0xF0) | (code >> 8), code & 0xFF))
-            self._expect_reply(i)
-            self._send(self._message(m, data), cyclic=True)
+            code = enc.encode(t)  # float_to_uint(t, t_min, t_max, T_BITS)
+            if fresh[i]:  # _expect_reply
+                fresh[i] = False
+                self._n_missing += 1
+            send(Message(arbitration_id=m.motor_id, data=head + bytes((nibble | (code >> 8), code & 0xFF)),
+                         is_extended_id=False, is_fd=fd, bitrate_switch=fd), cyclic=True)
 
     def statuses(self) -> list[DriveStatus]:
         """Copies of the per-motor status (faults are latched until the next start())."""
