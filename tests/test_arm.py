@@ -147,3 +147,74 @@ def test_state_attributes_are_copies(paper: RobotModel) -> None:
     q = plant.q
     q[0] = 99.0
     assert plant.q[0] == 0.3
+
+
+# --- the fast paths: same numbers as the plain code, and the Adams–Bashforth option -----------
+
+
+def test_scenario_disturbance_inputs_into_is_tau_minus_sample_bit_for_bit() -> None:
+    d = ScenarioDisturbance.ismc(3)
+    tau = np.array([0.3, -1.2, 2.5])
+    for t0 in (0.0, 4.9995, 5.0, 7.3):  # before, across and after the step at 5 s
+        times = t0 + 0.5e-4 * np.arange(21)
+        out = np.empty((21, 3))
+        np.testing.assert_array_equal(d.inputs_into(tau, times, out), tau - d.sample(times))
+
+
+def _fine_rk4(model: RobotModel, q, dq, tau, duration: float, t0: float, disturbance=None) -> ArmPlant:
+    ref = ArmPlant(model, q, dq, substep_s=1e-6, disturbance=disturbance, t0=t0)
+    ref.advance(tau, duration)
+    return ref
+
+
+@pytest.mark.parametrize("urdf, dist", [("paper2dof.urdf", None), ("arm3dof_load.urdf", ScenarioDisturbance.ismc(3))])
+def test_ab4_matches_rk4_to_the_roundoff_scale_over_a_tick(urdf: str, dist: ScenarioDisturbance | None) -> None:
+    """The "ab4" option (RK4 start, then 4-step Adams–Bashforth, same 0.1 ms sub-step, 19 ABA
+    calls per 1 ms instead of 40) against RK4 at 1 µs as the reference, from fast states.
+    RK4 at 0.1 ms sits at roundoff (measured <= 5e-14 rad, 5e-13 rad/s); ab4 stays within
+    5e-12 rad and 1e-9 rad/s (measured 8e-13 rad, 2.6e-10 rad/s from random states at up to
+    5 rad/s; ~1e-11 rad/s along the scenarios' runs), far below an encoder count (4e-5 rad)."""
+    model = RobotModel.from_urdf(URDF / urdf)
+    n = model.n_joints
+    rng = np.random.default_rng(1)
+    worst_rk4, worst_ab4 = np.zeros(2), np.zeros(2)
+    for _ in range(20):
+        q, dq = rng.uniform(-2.0, 2.0, n), rng.uniform(-5.0, 5.0, n)
+        tau, t0 = rng.uniform(-5.0, 5.0, n), float(rng.uniform(0.0, 10.0))
+        ref = _fine_rk4(model, q, dq, tau, 1e-3, t0, dist)
+        for method, worst in (("rk4", worst_rk4), ("ab4", worst_ab4)):
+            p = ArmPlant(model, q, dq, disturbance=dist, t0=t0, method=method)
+            p.advance(tau, 1e-3)
+            np.maximum(worst, [np.abs(p.q - ref.q).max(), np.abs(p.dq - ref.dq).max()], out=worst)
+    assert worst_rk4[0] < 1e-13 and worst_rk4[1] < 1e-12
+    assert worst_ab4[0] < 5e-12 and worst_ab4[1] < 1e-9
+    # and it is really a 4th-order method, not RK4 under another name: at a 10x coarser
+    # sub-step its error grows by ~1e4 (lower order would show ~1e2-1e3)
+    q, dq, tau = np.array([0.3, 0.5] + [0.2] * (n - 2)), np.full(n, 3.0), np.full(n, 1.0)
+    ref = _fine_rk4(model, q, dq, tau, 2e-2, 0.0, dist)
+    errs = []
+    for h in (1e-3, 1e-4 * 10 ** 0.5):
+        p = ArmPlant(model, q, dq, substep_s=h, disturbance=dist, method="ab4")
+        p.advance(tau, 2e-2)
+        errs.append(np.abs(p.dq - ref.dq).max())
+    assert 10 ** 1.5 < errs[0] / errs[1] < 10 ** 2.4  # h ratio 10^0.5: order 4 gives 10^2
+
+
+def test_ab4_below_four_substeps_is_rk4_and_needs_a_known_method(paper: RobotModel) -> None:
+    a = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], method="rk4")
+    b = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], method="ab4")
+    a.advance([1.0, 0.5], 3e-4)
+    b.advance([1.0, 0.5], 3e-4)
+    np.testing.assert_array_equal(a.q, b.q)
+    np.testing.assert_array_equal(a.dq, b.dq)
+    with pytest.raises(PlantError, match="method"):
+        ArmPlant(paper, [0.0, 0.0], [0.0, 0.0], method="euler")
+
+
+def test_ab4_non_finite_result_raises_and_keeps_the_state(paper: RobotModel) -> None:
+    plant = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0], method="ab4")
+    with pytest.raises(PlantError, match="non-finite"):
+        plant.advance([1e300, 1e300], 1e-3)
+    np.testing.assert_array_equal(plant.q, [0.3, 0.5])
+    plant.advance([0.0, 0.0], 1e-3)  # a later advance is clean (no NaN leaks from the workspace)
+    assert np.all(np.isfinite(plant.q))

@@ -65,6 +65,24 @@ class ScenarioDisturbance:
         step = np.where(times >= self.step_time_s, self.step_torque, 0.0)
         return self.amplitude * np.sin(times * self._omega + self._phase) + step
 
+    def inputs_into(self, tau: np.ndarray, times: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out[k] = τ − D(times[k])``, bit for bit ``tau - self.sample(times)``, in place.
+
+        The plant's hot path (one call per advance): the same operations in the same order as
+        :meth:`sample`, without its temporaries. Finite times give finite values (the
+        parameters are checked finite), so the caller need not check them again.
+        """
+        np.multiply(times[:, None], self._omega, out=out)
+        out += self._phase
+        np.sin(out, out=out)
+        np.multiply(self.amplitude, out, out=out)
+        if times[-1] >= self.step_time_s:  # times ascend: the step is on for some or all of them
+            if times[0] >= self.step_time_s:
+                out += self.step_torque
+            else:
+                out += np.where(times[:, None] >= self.step_time_s, self.step_torque, 0.0)
+        return np.subtract(tau, out, out=out)
+
 
 @lru_cache(maxsize=8)
 def _rk4_coefficients(h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -82,6 +100,30 @@ def _rk4_coefficients(h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     for c in (c2, c3, c4, cf):
         c.setflags(write=False)
     return c2, c3, c4, cf
+
+
+@lru_cache(maxsize=8)
+def _ab4_coefficients(h: float) -> tuple[np.ndarray, ...]:
+    """Update rows of 4-step Adams–Bashforth over the history [q, v, v_0..v_3, a_0..a_3], one
+    per ring position: step k writes slot k mod 4 and uses weights 55, −59, 37, −9 (/24) on
+    slots k, k−1, k−2, k−3 (mod 4). The rows give the increment of (q, v)."""
+    w = (55.0, -59.0, 37.0, -9.0)
+    out = []
+    for slot in range(4):
+        c = np.zeros((2, 10))
+        for lag, weight in enumerate(w):
+            j = (slot - lag) % 4
+            c[0, 2 + j] = h * weight / 24.0
+            c[1, 6 + j] = h * weight / 24.0
+        c.setflags(write=False)
+        out.append(c)
+    return tuple(out)
+
+
+#: Integration methods of :class:`ArmPlant` (``method=``).
+INTEGRATORS = ("rk4", "ab4")
+
+_LOCAL = pin.Convention.LOCAL  # aba's default, passed explicitly: Boost.Python's default-argument path costs ~1 µs a call
 
 
 def _as_vector(name: str, value: Sequence[float] | np.ndarray, n: int) -> np.ndarray:
@@ -110,7 +152,10 @@ class ArmPlant:
         substep_s: float = 1e-4,
         disturbance: Disturbance | None = None,
         t0: float = 0.0,
+        method: str = "rk4",
     ) -> None:
+        """``method``: "rk4" (classical RK4, four ABA calls per sub-step) or "ab4" (see
+        :meth:`_integrate_ab4`: RK4 start, then one ABA call per sub-step)."""
         if not (math.isfinite(substep_s) and substep_s > 0.0):
             raise PlantError(f"substep_s must be finite and > 0, got {substep_s}")
         if not math.isfinite(t0):
@@ -125,10 +170,21 @@ class ArmPlant:
         self._dq = _as_vector("dq0", dq0, self.n_joints)
         self._t = float(t0)
         n = self.n_joints
-        # Preallocated RK4 workspace.
-        self._buffers = (np.zeros((6, n)), np.zeros((2, n)), np.zeros((2, n)), np.zeros((2, n)), np.zeros((2, n)))
-        basis, s2, s3, s4, _ = self._buffers
-        self._views = (basis[0], basis[1], s2[0], s2[1], s3[0], s3[1], s4[0], s4[1], basis[0:2])
+        if method not in INTEGRATORS:
+            raise PlantError(f"method must be one of {', '.join(INTEGRATORS)}, got {method!r}")
+        self.method = method
+        # Preallocated workspace: two RK4 bases [q, v, a1..a4] used in turn, the stage states,
+        # and the Adams–Bashforth history [q, v, v_0..v_3, a_0..a_3] (ring of four slots).
+        self._bases = (np.zeros((6, n)), np.zeros((6, n)))
+        self._stages = (np.zeros((2, n)), np.zeros((2, n)), np.zeros((2, n)))
+        s2, s3, s4 = self._stages
+        self._stage_views = (s2[0], s2[1], s3[0], s3[1], s4[0], s4[1])
+        b0, b1 = self._bases
+        self._sides = ((b0, b0[0], b0[1], b1[0:2]), (b1, b1[0], b1[1], b0[0:2]))
+        hist = np.zeros((10, n))
+        self._ab_views = (hist, [hist[2 + i] for i in range(4)], [hist[6 + i] for i in range(4)], hist[0:2], hist[0],
+                          hist[1], np.zeros((2, n)))
+        self._input_key: tuple[float, int] | None = None
 
     @property
     def t(self) -> float:
@@ -172,7 +228,9 @@ class ArmPlant:
         self._t = float(t_target)
 
     def advance(self, tau: Sequence[float] | np.ndarray, duration: float) -> None:
-        """Hold τ [N·m] for ``duration`` [s]: ceil(duration/substep_s) equal RK4 sub-steps.
+        """Hold τ [N·m] for ``duration`` [s]: ceil(duration/substep_s) equal sub-steps
+        (classical RK4, or with ``method="ab4"`` RK4 for the first three and Adams–Bashforth
+        for the rest, see :meth:`_integrate_ab4`).
 
         The state is committed only if it stays finite.
         :raises PlantError: non-finite or wrong-size τ, negative duration, non-finite result.
@@ -185,20 +243,34 @@ class ArmPlant:
         n_sub = max(1, math.ceil(duration / self.substep_s - 1e-9))
         h = duration / n_sub
         inputs = self._stage_inputs(tau, h, n_sub)
-        q, dq = self._integrate(self._q, self._dq, tau, inputs, h, n_sub)
-        if not np.isfinite(self._buffers[0][0:2]).all():
+        if self.method == "ab4" and n_sub > 3:
+            final = self._integrate_ab4(self._q, self._dq, tau, inputs, h, n_sub)
+        else:
+            final = self._integrate(self._q, self._dq, tau, inputs, h, n_sub)
+        if not np.isfinite(final).all():
+            q, dq = final[0], final[1]
             raise PlantError(
                 f"plant state became non-finite between t={self._t:.6f} s and t={self._t + duration:.6f} s "
                 f"(q={q.tolist()}, dq={dq.tolist()}, tau={tau.tolist()})"
             )
-        self._q, self._dq = q, dq
+        self._q, self._dq = final[0].copy(), final[1].copy()
         self._t += duration
 
     def _stage_inputs(self, tau: np.ndarray, h: float, n_sub: int) -> np.ndarray | None:
-        """τ − D at the 2·n_sub + 1 half-step instants, or None when there is no disturbance."""
+        """τ − D at the 2·n_sub + 1 half-step instants, or None when there is no disturbance.
+
+        The result may be a reused buffer: valid until the next call.
+        """
         if self.disturbance is None:
             return None
-        times = self._t + 0.5 * h * np.arange(2 * n_sub + 1)
+        key = (h, n_sub)
+        if self._input_key != key:  # one entry: the simulator's ticks all have the same (h, n_sub)
+            self._half_steps = 0.5 * h * np.arange(2 * n_sub + 1)
+            self._input_buf = np.empty((2 * n_sub + 1, self.n_joints))
+            self._input_key = key
+        times = self._t + self._half_steps
+        if type(self.disturbance) is ScenarioDisturbance:  # known finite: no check, no temporaries
+            return self.disturbance.inputs_into(tau, times, self._input_buf)
         sample = getattr(self.disturbance, "sample", None)
         if sample is not None:
             d = np.asarray(sample(times), dtype=float)
@@ -210,36 +282,89 @@ class ArmPlant:
 
     def _integrate(
         self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, inputs: np.ndarray | None, h: float, n_sub: int
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> np.ndarray:
         """Classical RK4 on (q, q̇), with every stage state one small matrix product.
 
         The basis B = [q, v, a1, a2, a3, a4] (rows; a_k the stage accelerations from ABA) makes
         each RK4 stage a fixed linear combination (see :func:`_rk4_coefficients`), so a
         sub-step costs four ABA calls and four 2×6 @ 6×n products instead of ~25 array ops.
+        Two bases alternate: the update of one sub-step is written straight into the (q, v)
+        rows of the other. Returns the final [q, v] (a view into the workspace).
         """
-        aba, model, data, dot = pin.aba, self._pin_model, self._pin_data, np.dot
+        aba, model, data, dot, local = pin.aba, self._pin_model, self._pin_data, np.dot, _LOCAL
         c2, c3, c4, cf = _rk4_coefficients(h)
-        basis, s2, s3, s4, sf = self._buffers
-        basis[0] = q
-        basis[1] = v
-        basis[2:] = 0.0  # a failed (non-finite) advance must not leak NaN through 0·NaN
-        bq, bv, s2q, s2v, s3q, s3v, s4q, s4v, state = self._views
+        (b0, b1), (s2, s3, s4) = self._bases, self._stages
+        b0[0] = q
+        b0[1] = v
+        b0[2:] = 0.0  # a failed (non-finite) advance must not leak NaN through 0·NaN
+        b1[2:] = 0.0
+        s2q, s2v, s3q, s3v, s4q, s4v = self._stage_views
         rows = [tau] * (2 * n_sub + 1) if inputs is None else list(inputs)
+        sides = self._sides
         try:
-            for k in range(0, 2 * n_sub, 2):
-                u0, um, u1 = rows[k], rows[k + 1], rows[k + 2]
-                basis[2] = aba(model, data, bq, bv, u0)
+            for k in range(n_sub):
+                basis, bq, bv, nxt = sides[k & 1]
+                u0, um, u1 = rows[2 * k], rows[2 * k + 1], rows[2 * k + 2]
+                basis[2] = aba(model, data, bq, bv, u0, local)
                 dot(c2, basis, out=s2)
-                basis[3] = aba(model, data, s2q, s2v, um)
+                basis[3] = aba(model, data, s2q, s2v, um, local)
                 dot(c3, basis, out=s3)
-                basis[4] = aba(model, data, s3q, s3v, um)
+                basis[4] = aba(model, data, s3q, s3v, um, local)
                 dot(c4, basis, out=s4)
-                basis[5] = aba(model, data, s4q, s4v, u1)
-                dot(cf, basis, out=sf)
-                state[...] = sf
+                basis[5] = aba(model, data, s4q, s4v, u1, local)
+                dot(cf, basis, out=nxt)
         except (ValueError, RuntimeError) as err:
             raise PlantError(f"ABA failed at t={self._t:.6f} s: {err}") from err
-        return basis[0].copy(), basis[1].copy()
+        return sides[n_sub & 1][0][0:2]
+
+    def _integrate_ab4(
+        self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, inputs: np.ndarray | None, h: float, n_sub: int
+    ) -> np.ndarray:
+        """RK4 for the first three sub-steps, then 4-step Adams–Bashforth (order 4) on (q, q̇).
+
+        x_{n+1} = x_n + h/24·(55 f_n − 59 f_{n−1} + 37 f_{n−2} − 9 f_{n−3}),  f = (q̇, q̈),
+        one ABA call per sub-step instead of four. The history is restarted in every call
+        (the held torque changes between calls; f is smooth only within a hold), from the
+        RK4 sub-steps' own first stages, so n_sub = 10 costs 3·4 + 7 = 19 ABA calls instead of
+        40. Same sub-step h as RK4 (ISMC.md: ≤ 0.1 ms); its accuracy against RK4 is checked in
+        tests/test_arm.py.
+        """
+        aba, model, data, dot, local = pin.aba, self._pin_model, self._pin_data, np.dot, _LOCAL
+        c2, c3, c4, cf = _rk4_coefficients(h)
+        ab = _ab4_coefficients(h)
+        (b0, b1), (s2, s3, s4) = self._bases, self._stages
+        b0[0] = q
+        b0[1] = v
+        b0[2:] = 0.0
+        b1[2:] = 0.0
+        s2q, s2v, s3q, s3v, s4q, s4v = self._stage_views
+        hist, hv, ha, hstate, hq, hv_now, out = self._ab_views
+        rows = [tau] * (2 * n_sub + 1) if inputs is None else list(inputs)
+        sides = self._sides
+        try:
+            for k in range(3):
+                basis, bq, bv, nxt = sides[k & 1]
+                u0, um, u1 = rows[2 * k], rows[2 * k + 1], rows[2 * k + 2]
+                a1 = basis[2] = aba(model, data, bq, bv, u0, local)
+                hv[k][...] = bv
+                ha[k][...] = a1
+                dot(c2, basis, out=s2)
+                basis[3] = aba(model, data, s2q, s2v, um, local)
+                dot(c3, basis, out=s3)
+                basis[4] = aba(model, data, s3q, s3v, um, local)
+                dot(c4, basis, out=s4)
+                basis[5] = aba(model, data, s4q, s4v, u1, local)
+                dot(cf, basis, out=nxt)
+            hstate[...] = sides[1][0][0:2]  # after three sub-steps the state is in basis 1
+            for k in range(3, n_sub):
+                slot = k & 3
+                hv[slot][...] = hv_now
+                ha[slot][...] = aba(model, data, hq, hv_now, rows[2 * k], local)
+                dot(ab[slot], hist, out=out)
+                hstate += out
+        except (ValueError, RuntimeError) as err:
+            raise PlantError(f"ABA failed at t={self._t:.6f} s: {err}") from err
+        return hstate
 
     def energy(self) -> float:
         """Kinetic + gravitational potential energy of the current state [J]."""
