@@ -19,7 +19,7 @@ import numpy as np
 from controller.base import ControlState, Measurement, Reference
 from controller.errors import ParameterError
 from controller.model import RobotModel
-from controller.params import IntegralMode, Switching, VectorLike, check_dt, choice, positive_scalar, vector
+from controller.params import IntegralMode, Switching, VectorLike, check_dt, choice, clip, positive_scalar, vector
 from controller.sliding import BoundController, sliding_terms, sliding_torque
 
 # Field name -> public parameter name (override key).
@@ -103,7 +103,7 @@ class ISMC(BoundController):
             raw = ring.sum(axis=0)  # exact each tick: no add/subtract drift
         else:
             raw = state.integral + increment
-        integral = np.clip(raw, p.I_min, p.I_max)
+        integral = clip(raw, p.I_min, p.I_max)
         gain = adaptive_gain(np.abs(terms.e), integral, p.delta, p.K0, p.K_max)
         tau = sliding_torque(terms, gain, p.phi, p.switching)
         return tau, ISMCState(e=terms.e, s=terms.s, k=gain, integral=integral, ring=ring, ring_index=index)
@@ -111,5 +111,10 @@ class ISMC(BoundController):
 
 def adaptive_gain(abs_e: np.ndarray, integral: np.ndarray, delta: np.ndarray, K0: np.ndarray, K_max: np.ndarray) -> np.ndarray:
     """K = min((1 + sgn(|e| − δ))·exp(min(|e|, ln K_max)) + K0 + exp(I), K_max) (paper eq. 15)."""
-    boost = (1.0 + np.sign(abs_e - delta)) * np.exp(np.minimum(abs_e, np.log(K_max)))
-    return np.minimum(boost + K0 + np.exp(integral), K_max)
+    gain = abs_e - delta  # the same operations in the same order, in place
+    np.sign(gain, out=gain)
+    gain += 1.0
+    gain *= np.exp(np.minimum(abs_e, np.log(K_max)))
+    gain += K0
+    gain += np.exp(integral)
+    return np.minimum(gain, K_max, out=gain)

@@ -116,6 +116,8 @@ class ISMCPlus:
         self.params = params
         self.dt = dt
         self.n_joints = model.n_joints
+        self._consts = (params.lam, params.psi, params.I_min, params.I_max, params.delta, params.K0, params.K_max,
+                        np.log(params.K_max), params.omega_s, params.omega_i, params.z_max, -params.z_max)
 
     def initial_state(self) -> ISMCPlusState:
         n = self.n_joints
@@ -123,6 +125,55 @@ class ISMCPlus:
 
     def step(self, state: ISMCPlusState, measurement: Measurement, reference: Reference,
              dt: float) -> tuple[np.ndarray, ISMCPlusState]:
+        # The law of sliding_terms + adaptive_gain written out with the fewest NumPy calls and
+        # no Python-level wrappers (np.clip = maximum then minimum): the same element-wise
+        # operations in the same order, so the same numbers (tests/test_ismc_plus.py checks it
+        # against _step_reference below).
+        check_dt(dt)
+        lam, psi, I_min, I_max, delta, K0, K_max, log_K_max, omega_s, omega_i, z_max, neg_z_max = self._consts
+        absolute, maximum, minimum = np.abs, np.maximum, np.minimum
+        q, dq = measurement.q, measurement.dq
+        e = q - reference.q
+        de = dq - reference.dq
+        M, C, g = self.model.dynamics(q, dq)
+        lam_e = lam * e
+        s = de + lam_e
+        tau = M @ (reference.ddq - lam * de)  # τ_eq = M̂ q̈_r + Ĉ q̇_r + ĝ
+        tau += C @ (reference.dq - lam_e)
+        tau += g
+        integral = absolute(s)  # I ← clip(I + (|S| − ψ)·dt, I_min, I_max)
+        integral -= psi
+        integral *= dt
+        integral += state.integral
+        maximum(integral, I_min, out=integral)
+        minimum(integral, I_max, out=integral)
+        abs_e = absolute(e)  # K = min((1 + sgn(|e| − δ))·exp(min(|e|, ln K_max)) + K0 + exp(I), K_max)
+        gain = abs_e - delta
+        np.sign(gain, out=gain)
+        gain += 1.0
+        minimum(abs_e, log_K_max, out=abs_e)
+        gain *= np.exp(abs_e, out=abs_e)
+        gain += K0
+        gain += np.exp(integral)
+        minimum(gain, K_max, out=gain)
+        tau_lin = M @ (omega_s * s)
+        linear = absolute(tau_lin) < gain
+        step = omega_i * tau_lin
+        step *= dt
+        z = np.where(linear, step, 0.0)  # z ← clip(z + ω_i τ_lin dt on unsaturated joints, ±z_max)
+        z += state.z
+        maximum(z, neg_z_max, out=z)
+        minimum(z, z_max, out=z)
+        maximum(tau_lin, -gain, out=tau_lin)  # τ_sw = clip(τ_lin, −K, K)
+        minimum(tau_lin, gain, out=tau_lin)
+        tau -= tau_lin
+        tau -= z
+        return tau, ISMCPlusState(e=e, s=s, k=gain, integral=integral, z=z)
+
+    def _step_reference(self, state: ISMCPlusState, measurement: Measurement, reference: Reference,
+                        dt: float) -> tuple[np.ndarray, ISMCPlusState]:
+        """The law as first written (sliding_terms, adaptive_gain, np.clip): the readable
+        statement :meth:`step` must reproduce bit for bit."""
         check_dt(dt)
         p = self.params
         terms = sliding_terms(self.model, measurement, reference, p.lam)

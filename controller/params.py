@@ -105,14 +105,24 @@ def sgn(x: np.ndarray) -> np.ndarray:
 
 
 def sat(x: np.ndarray) -> np.ndarray:
-    """clip(x, −1, 1)."""
-    return np.clip(x, -1.0, 1.0)
+    """clip(x, −1, 1) (as maximum then minimum: np.clip's numbers without its Python wrapper)."""
+    out = np.maximum(x, -1.0)
+    return np.minimum(out, 1.0, out=out)
+
+
+def clip(x: np.ndarray, lower: np.ndarray | float, upper: np.ndarray | float) -> np.ndarray:
+    """np.clip(x, lower, upper) for lower <= upper, bit for bit, at a third of its cost on
+    small vectors (np.clip goes through a Python-level wrapper; this is two ufunc calls)."""
+    out = np.maximum(x, lower)
+    return np.minimum(out, upper, out=out)
 
 
 def switch(s: np.ndarray, phi: np.ndarray, mode: Switching) -> np.ndarray:
     """sw(S): sat(S/φ) or sgn(S)."""
     if mode is Switching.SAT:
-        return np.clip(s / phi, -1.0, 1.0)
+        out = s / phi
+        np.maximum(out, -1.0, out=out)
+        return np.minimum(out, 1.0, out=out)
     return np.sign(s)
 
 

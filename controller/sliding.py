@@ -36,17 +36,22 @@ class SlidingTerms(NamedTuple):
 
 def sliding_terms(model: RobotModel, measurement: Measurement, reference: Reference, lam: np.ndarray) -> SlidingTerms:
     """e, ė, S and τ_eq = M̂ q̈_r + Ĉ q̇_r + ĝ at one sample (three Pinocchio calls)."""
-    e = measurement.q - reference.q
-    de = measurement.dq - reference.dq
-    M, C, g = model.dynamics(measurement.q, measurement.dq)
-    dq_r = reference.dq - lam * e
-    ddq_r = reference.ddq - lam * de
-    return SlidingTerms(e=e, de=de, s=de + lam * e, tau_eq=M @ ddq_r + C @ dq_r + g, M=M)
+    q, dq = measurement.q, measurement.dq
+    e = q - reference.q
+    de = dq - reference.dq
+    M, C, g = model.dynamics(q, dq)
+    lam_e = lam * e
+    tau_eq = M @ (reference.ddq - lam * de)  # in place below: the same sums in the same order
+    tau_eq += C @ (reference.dq - lam_e)
+    tau_eq += g
+    return SlidingTerms(e=e, de=de, s=de + lam_e, tau_eq=tau_eq, M=M)
 
 
 def sliding_torque(terms: SlidingTerms, gain: np.ndarray, phi: np.ndarray, mode: Switching) -> np.ndarray:
     """τ = τ_eq − K ∘ sw(S)."""
-    return terms.tau_eq - gain * switch(terms.s, phi, mode)
+    sw = switch(terms.s, phi, mode)
+    sw *= gain
+    return np.subtract(terms.tau_eq, sw, out=sw)
 
 
 def _sample_configurations(model: RobotModel) -> np.ndarray:

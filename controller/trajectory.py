@@ -44,6 +44,9 @@ class Sinusoid:
         object.__setattr__(self, "amplitude", _per_joint("amplitude", amplitude, n))
         object.__setattr__(self, "omega", _per_joint("omega", omega, n))
         object.__setattr__(self, "phase", _per_joint("phase", phase, n))
+        aw = self.amplitude * self.omega  # the products at() needs, once (same values)
+        object.__setattr__(self, "_aw", aw)
+        object.__setattr__(self, "_neg_aw_omega", -aw * self.omega)
 
     @property
     def n_joints(self) -> int:
@@ -53,10 +56,23 @@ class Sinusoid:
         """Position, velocity and acceleration at time t [s]."""
         if not math.isfinite(t):
             raise ParameterError(f"t must be finite, got {t}")
-        arg = self.omega * t + self.phase
-        s, c = np.sin(arg), np.cos(arg)
-        aw = self.amplitude * self.omega
-        return Reference(q=self.offset + self.amplitude * s, dq=aw * c, ddq=-aw * self.omega * s)
+        arg = self.omega * t
+        arg += self.phase
+        s = np.sin(arg)
+        return Reference(q=self.offset + self.amplitude * s, dq=self._aw * np.cos(arg, out=arg), ddq=self._neg_aw_omega * s)
+
+    def table(self, times: np.ndarray) -> list[Reference]:
+        """``[self.at(t) for t in times]`` computed in one vectorised pass (the same element-wise
+        operations, so the same numbers): the offline simulator's whole reference at once."""
+        times = np.asarray(times, dtype=float)
+        if not np.all(np.isfinite(times)):
+            raise ParameterError("times must be finite")
+        arg = self.omega * times[:, None] + self.phase
+        s = np.sin(arg)
+        q = self.offset + self.amplitude * s
+        dq = self._aw * np.cos(arg)
+        ddq = self._neg_aw_omega * s
+        return [Reference(q=q[k], dq=dq[k], ddq=ddq[k]) for k in range(times.size)]
 
     def to_dict(self) -> dict[str, list[float]]:
         """JSON-serialisable description (for run records)."""

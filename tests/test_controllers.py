@@ -257,3 +257,27 @@ def test_ismc_gain_starts_high_and_decays() -> None:
     assert all(last < 0.9 * start for last, start in zip(m["K_mean_last"], m["K_start"]))
     sgn = run_paper2dof("ismc_sgn", 2.0)
     assert all(last < 0.7 * start for last, start in zip(sgn["K_mean_last"], sgn["K_start"]))
+
+
+def test_clip_sat_and_switch_are_np_clip_bit_for_bit() -> None:
+    from controller.params import clip, sat, switch, Switching
+
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.normal(0.0, 2.0, 64), [0.0, -0.0, 1.0, -1.0, 1e300, -1e300]])
+    lo, hi = -rng.uniform(0.1, 1.5, x.size), rng.uniform(0.1, 1.5, x.size)
+    np.testing.assert_array_equal(clip(x, lo, hi), np.clip(x, lo, hi))
+    np.testing.assert_array_equal(sat(x), np.clip(x, -1.0, 1.0))
+    phi = rng.uniform(0.1, 2.0, x.size)
+    np.testing.assert_array_equal(switch(x, phi, Switching.SAT), np.clip(x / phi, -1.0, 1.0))
+    np.testing.assert_array_equal(switch(x, phi, Switching.SGN), np.sign(x))
+
+
+def test_sinusoid_table_is_at_tick_by_tick() -> None:
+    from controller.trajectory import Sinusoid
+
+    ref = Sinusoid(offset=[0.0, -0.4, 0.8], amplitude=[1.0, 0.4, 0.4], omega=[0.5, 1.0, 1.0], phase=[0.0, 0.0, np.pi / 2])
+    times = np.arange(5000) * 1e-3
+    for k, r in enumerate(ref.table(times)):
+        one = ref.at(float(times[k]))
+        for name in ("q", "dq", "ddq"):
+            np.testing.assert_array_equal(getattr(r, name), getattr(one, name))

@@ -97,3 +97,25 @@ def test_unknown_payload_no_steady_error_and_no_gain_runaway():
     assert plus["settle_time"] < 1.0
     assert max(plus["K_mean_last"]) < 15.0 and max(paper["K_mean_last"]) == pytest.approx(50.0)
     assert max(plus["tv_per_s"]) < 10.0
+
+
+def test_fast_step_is_the_reference_statement_bit_for_bit(model: RobotModel) -> None:
+    """step() is sliding_terms + adaptive_gain + np.clip written out without wrappers: the
+    same numbers, tick after tick, through saturation, the integrator's clamp and back."""
+    ctrl = make_controller("ismc_plus", model, DT, {"z_max": 0.5})
+    rng = np.random.default_rng(7)
+    fast = slow = ctrl.initial_state()
+    clamped = boosted = False
+    for k in range(400):
+        scale = 2.0 if k % 50 < 5 else 0.02  # bursts of large errors: saturated joints, K boosted
+        q = rng.uniform(-2.0, 2.0, 3)
+        meas = Measurement(q, rng.uniform(-1.0, 1.0, 3))
+        ref = Reference(q + rng.normal(0.0, scale, 3), meas.dq + rng.normal(0.0, scale, 3), rng.uniform(-1.0, 1.0, 3))
+        tau_f, fast = ctrl.step(fast, meas, ref, DT)
+        tau_s, slow = ctrl._step_reference(slow, meas, ref, DT)
+        np.testing.assert_array_equal(tau_f, tau_s)
+        for name in ("e", "s", "k", "integral", "z"):
+            np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+        clamped |= bool(np.any(np.abs(fast.z) == 0.5))
+        boosted |= bool(np.any(fast.k == 50.0))
+    assert clamped and boosted  # the clamps were exercised, not only the linear regime
