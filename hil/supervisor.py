@@ -54,6 +54,12 @@ class JointLimits:
 
 
 class Supervisor:
+    """Checks every cycle; the common case (all within limits) is a few float comparisons.
+
+    The fast paths compare plain floats (a NaN fails every comparison, so it falls through to
+    the exact numpy checks, which name the reason in their order of precedence).
+    """
+
     def __init__(self, limits: JointLimits, *, missing_frame_limit: int, joint_names: tuple[str, ...]) -> None:
         self.limits = limits
         self.missing_frame_limit = missing_frame_limit
@@ -62,6 +68,9 @@ class Supervisor:
         self.reason = StopReason.NONE
         self.detail = ""
         self.torque_limited_cycles = 0
+        self._bounds = tuple(zip(limits.position_min.tolist(), limits.position_max.tolist(),
+                                 limits.velocity.tolist()))
+        self._torque = tuple(limits.torque.tolist())
 
     def _stop(self, reason: StopReason, detail: str) -> StopReason:
         if self.reason is StopReason.NONE:
@@ -74,6 +83,13 @@ class Supervisor:
         if self._missing_streak >= self.missing_frame_limit:
             return self._stop(StopReason.FEEDBACK_LOST,
                               f"no feedback from {missing} joint(s) for {self._missing_streak} consecutive cycles")
+        for (lo, hi, vmax), x, v in zip(self._bounds, q.tolist(), dq.tolist()):
+            if not (lo <= x <= hi and -vmax <= v <= vmax):
+                return self._check_state(q, dq)
+        return StopReason.NONE
+
+    def _check_state(self, q: np.ndarray, dq: np.ndarray) -> StopReason:
+        """Which limit a state breaks, in order of precedence (NONE if none after all)."""
         if not (np.isfinite(q).all() and np.isfinite(dq).all()):
             return self._stop(StopReason.NON_FINITE, "non-finite joint feedback")
         lo, hi = self.limits.position_min, self.limits.position_max
@@ -91,6 +107,12 @@ class Supervisor:
 
     def limit_torque(self, requested: np.ndarray, out: np.ndarray) -> int:
         """Write the torque to send into `out`; returns supervisor flags for the record."""
+        for x, limit in zip(requested.tolist(), self._torque):
+            if not -limit <= x <= limit:
+                break
+        else:
+            out[:] = requested
+            return 0
         if not np.isfinite(requested).all():
             out[:] = 0.0
             self._stop(StopReason.NON_FINITE, "controller produced a non-finite torque")

@@ -1,0 +1,62 @@
+"""The supervisor's per-cycle checks: the float fast paths decide exactly as the numpy checks.
+
+The reference below is the supervisor's rule written out with numpy, in its order of
+precedence (NaN, position, velocity; torque: NaN stops, else clip); hypothesis throws states
+and torques at both, NaN, infinities and values exactly on the limits included.
+"""
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from hil.supervisor import FLAG_STOPPING, FLAG_TORQUE_LIMITED, JointLimits, StopReason, Supervisor
+
+LIMITS = JointLimits(torque=np.array([40.0, 20.0, 5.0]), velocity=np.array([10.0, 8.0, 12.0]),
+                     position_min=np.array([-3.0, -2.5, -1.0]), position_max=np.array([3.0, 2.5, 1.5]))
+NAMES = ("joint1", "joint2", "joint3")
+
+EDGES = [0.0, -3.0, 3.0, -2.5, 2.5, -1.0, 1.5, 10.0, -10.0, 8.0, -8.0, 12.0, 40.0, -40.0, 20.0, 5.0, -5.0,
+         float("nan"), float("inf"), -float("inf")]
+values = st.one_of(st.sampled_from(EDGES), st.floats(-50.0, 50.0), st.floats(allow_nan=True, allow_infinity=True))
+triples = st.lists(values, min_size=3, max_size=3).map(lambda v: np.array(v, dtype=float))
+
+
+def expected_state(q: np.ndarray, dq: np.ndarray) -> StopReason:
+    if not (np.isfinite(q).all() and np.isfinite(dq).all()):
+        return StopReason.NON_FINITE
+    if ((q < LIMITS.position_min) | (q > LIMITS.position_max)).any():
+        return StopReason.POSITION_LIMIT
+    if (np.abs(dq) > LIMITS.velocity).any():
+        return StopReason.VELOCITY_LIMIT
+    return StopReason.NONE
+
+
+@settings(max_examples=400, deadline=None)
+@given(q=triples, dq=triples)
+def test_state_checks_agree_with_the_numpy_rule(q: np.ndarray, dq: np.ndarray) -> None:
+    sup = Supervisor(LIMITS, missing_frame_limit=20, joint_names=NAMES)
+    assert sup.check_feedback(q, dq, 0) is expected_state(q, dq)
+    assert sup.reason is expected_state(q, dq)
+
+
+@settings(max_examples=400, deadline=None)
+@given(tau=triples)
+def test_torque_limit_agrees_with_clip(tau: np.ndarray) -> None:
+    sup = Supervisor(LIMITS, missing_frame_limit=20, joint_names=NAMES)
+    out = np.full(3, 123.0)
+    flags = sup.limit_torque(tau, out)
+    if not np.isfinite(tau).all():
+        assert flags == FLAG_STOPPING and np.array_equal(out, np.zeros(3))
+        assert sup.reason is StopReason.NON_FINITE
+        return
+    clipped = np.clip(tau, -LIMITS.torque, LIMITS.torque)
+    assert np.array_equal(out, clipped)
+    assert flags == (FLAG_TORQUE_LIMITED if (clipped != tau).any() else 0)
+    assert sup.torque_limited_cycles == (1 if flags else 0)
+
+
+def test_lost_feedback_wins_after_the_streak() -> None:
+    sup = Supervisor(LIMITS, missing_frame_limit=3, joint_names=NAMES)
+    q, dq = np.zeros(3), np.zeros(3)
+    assert [sup.check_feedback(q, dq, 1) for _ in range(3)] == [StopReason.NONE, StopReason.NONE, StopReason.FEEDBACK_LOST]
+    assert "3 consecutive cycles" in sup.detail
