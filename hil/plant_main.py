@@ -1,6 +1,7 @@
 """`hil plant`: the emulated arm of a config's scenario behind emulated drives on its buses."""
 from __future__ import annotations
 
+import gc
 import json
 import signal
 import sys
@@ -68,6 +69,11 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
                                         indices=g.indices, silencer=tx))
         emulator = Emulator(plant, emulated, clock=clock, period_s=1.0 / cfg.controller.rate_hz, faults=events)
         previous = {sig: signal.signal(sig, lambda *_: emulator.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+        # Everything built so far (Pinocchio model, object dictionaries, ~40 000 objects) lives for
+        # the whole run: out of the collector's reach, a full collection cannot stall the drives
+        # for the 15-25 ms it takes to walk them.
+        gc.collect()
+        gc.freeze()
         if ready is not None:
             ready(f"READY plant {cfg.robot} {clock} " + " ".join(g.bus.name for g in groups))
         try:

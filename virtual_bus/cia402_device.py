@@ -623,18 +623,24 @@ class Cia402DeviceGroup:
                 drive.after_nmt(frame.command, before[drive], now)
         self._routes_valid = False
 
-    def on_sync(self, now: float) -> None:
+    def on_sync(self, now: float, sampled: Callable[[], None] | None = None) -> None:
         """Send the TPDOs sampled from set_state's state, then apply the latched RPDOs.
 
         Every drive's TPDOs go out first (in drive order, as before), then every drive applies
         its latched RPDOs: a drive's TPDOs never depend on another drive, so the frames and the
         drives' states are those of one drive after the other, but the last TPDO leaves sooner.
+        `sampled()`, if given, is called exactly once in between (torques() still the ones that
+        held until this SYNC), also when the group is closed.
         """
         if self._closed:
+            if sampled is not None:
+                sampled()
             return
         self._routes()
         send = self._send
         synced = [drive for drive in self._drives if drive.sample_tpdos(send)]
+        if sampled is not None:
+            sampled()
         for drive in synced:
             drive.apply_latched()
 

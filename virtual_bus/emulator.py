@@ -8,6 +8,7 @@ as the controller. The arm is held (brakes on) until the controller starts cycli
 from __future__ import annotations
 
 import queue
+import select
 import threading
 import time
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ import can
 import numpy as np
 
 from virtual_bus.arm import ArmPlant
+from virtual_bus.bus import HubBus
 from virtual_bus.errors import VirtualBusError
 
 CLOCKS = ("realtime", "lockstep")
@@ -31,7 +33,9 @@ class EmulatedBus:
     """One bus with the device group on it and which arm joints that group drives."""
 
     bus: can.BusABC
-    group: Any  # Cia402DeviceGroup | MitDeviceGroup: handle, is_sync, torques, set_state, on_sync, poll, close
+    # Cia402DeviceGroup | MitDeviceGroup: handle, is_sync, torques, set_state, on_sync, poll, close (a group
+    # whose is_sync is ever true takes on_sync(now, sampled): `sampled()` once its TPDOs are out)
+    group: Any
     indices: tuple[int, ...]
     silencer: "SilenceableBus | None" = None  # what the group sends through, to make drives go silent
 
@@ -89,6 +93,11 @@ class Emulator:
             raise EmulatorError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.plant = plant
         self.buses = list(buses)
+        n = plant.q.size
+        self._ix = [np.asarray(eb.indices, dtype=np.intp) for eb in self.buses]
+        #: one bus driving every joint in order: whole arrays instead of fancy indexing
+        self._whole = len(self.buses) == 1 and tuple(self.buses[0].indices) == tuple(range(n))
+        self._held = np.zeros(n)  # at a SYNC: the torques that held until it
         self.clock = clock
         self.period_s = period_s
         self.on_trigger = on_trigger
@@ -135,20 +144,31 @@ class Emulator:
 
     # -- physics ---------------------------------------------------------------------------
     def _torques(self) -> np.ndarray:
-        for eb in self.buses:
-            self._tau[list(eb.indices)] = eb.group.torques()
+        if self._whole:
+            self._tau[:] = self.buses[0].group.torques()
+        else:
+            for eb, ix in zip(self.buses, self._ix):
+                self._tau[ix] = eb.group.torques()
         return self._tau
 
+    def _hold_torques(self) -> None:
+        self._held[:] = self._torques()
+
     def _publish_state(self) -> None:
-        q, dq = self.plant.q, self.plant.dq
-        for eb in self.buses:
-            ix = list(eb.indices)
+        q, dq = self.plant.q, self.plant.dq  # copies
+        if self._whole:
+            self.buses[0].group.set_state(q, dq)
+            return
+        for eb, ix in zip(self.buses, self._ix):
             eb.group.set_state(q[ix], dq[ix])
 
     def _update_brakes(self) -> None:
         enabled = np.zeros(self._braked.size, dtype=bool)
-        for eb in self.buses:
-            enabled[list(eb.indices)] = eb.group.enabled()
+        if self._whole:
+            enabled[:] = self.buses[0].group.enabled()
+        else:
+            for eb, ix in zip(self.buses, self._ix):
+                enabled[ix] = eb.group.enabled()
         engage = ~enabled & ~self._braked
         if engage.any():
             self._brake_q[engage] = self.plant.q[engage]
@@ -215,12 +235,15 @@ class Emulator:
         """Realtime SYNC on the only SYNC bus: the drives answer at once with the arm as
         integrated so far (a drive samples in microseconds; a plant step takes longer), then the
         arm catches up with the wall clock on the torque that held until this SYNC, and the next
-        period is integrated on the torque just latched, while the controller computes."""
-        held = self._torques().copy()
-        eb.group.on_sync(self.device_time(now))
+        period is integrated on the torque just latched, while the controller computes.
+
+        The group snapshots the held torques (`_hold_torques`) after its TPDOs went out and
+        before it applies the latched RPDOs: the same values as before on_sync, off the path
+        from the SYNC to the first TPDO."""
+        eb.group.on_sync(self.device_time(now), self._hold_torques)
         target = now - self._t0
         if target > self.plant.t:
-            self._move(target - self.plant.t, held)
+            self._move(target - self.plant.t, self._held)
         self.stats.triggers += 1
         self._move(self.period_s)
         self.stats.plant_time_s = self.plant.t
@@ -253,8 +276,11 @@ class Emulator:
             self._trigger(now)
 
     def run(self) -> EmulatorStats:
-        """Serve frames until stop(); one bus is read directly, several through reader threads."""
+        """Serve frames until stop(); one bus is read directly, several by select() on their
+        sockets (hilbus, SocketCAN) or else through reader threads."""
         next_poll = 0.0
+        if len(self.buses) > 1 and (fds := _selectable(self.buses)) is not None:
+            return self._run_select(fds)
         if len(self.buses) == 1:
             eb = self.buses[0]
             while not self._stop.is_set():
@@ -292,6 +318,40 @@ class Emulator:
                 self._idle(now)
         return self.stats
 
+    def _run_select(self, fds: list[int]) -> EmulatorStats:
+        """Several buses in this thread: wait on all their sockets at once, then take one frame
+        from each readable bus per round (no reader thread, so no thread hop per frame)."""
+        pairs = list(zip(fds, self.buses))
+        next_poll = 0.0
+        while not self._stop.is_set():
+            dev = self.device_time(time.monotonic())
+            timeout = max(0.0, min(0.05, next_poll - dev)) if next_poll else 0.05
+            try:
+                ready = select.select(fds, [], [], timeout)[0]
+            except (OSError, ValueError) as err:
+                raise EmulatorError(f"waiting on the buses: {err}") from err
+            for fd, eb in pairs:
+                if fd not in ready:
+                    continue
+                try:
+                    msg = eb.bus.recv(0.0)
+                except can.CanError as err:
+                    raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
+                now = time.monotonic()
+                if msg is not None:
+                    self.handle(eb, msg, now)
+                dev = self.device_time(now)
+                if dev >= next_poll:
+                    next_poll = min(b.group.poll(dev) for b in self.buses)
+                    self._idle(now)
+            if not ready:
+                now = time.monotonic()
+                dev = self.device_time(now)
+                if dev >= next_poll:
+                    next_poll = min(b.group.poll(dev) for b in self.buses)
+                    self._idle(now)
+        return self.stats
+
     def _idle(self, now: float) -> None:
         """After the drives' timers ran: a realtime arm keeps moving (or is braked) with no frames."""
         if self.clock == "realtime":
@@ -313,6 +373,24 @@ class Emulator:
     def close(self) -> None:
         for eb in self.buses:
             eb.group.close()
+
+
+def _selectable(buses: Sequence[EmulatedBus]) -> list[int] | None:
+    """The file descriptors to select() on, when every bus is one whose readable socket means
+    a frame for recv (hilbus, python-can SocketCAN); None otherwise (reader threads)."""
+    fds = []
+    for eb in buses:
+        bus = eb.bus
+        if not (isinstance(bus, HubBus) or type(bus).__name__ == "SocketcanBus"):
+            return None
+        try:
+            fd = bus.fileno()
+        except (NotImplementedError, OSError, ValueError):
+            return None
+        if not isinstance(fd, int) or fd < 0:
+            return None
+        fds.append(fd)
+    return fds
 
 
 def _uses_sync(eb: EmulatedBus) -> bool:
