@@ -136,10 +136,12 @@ class _MitSide:
     """Replies -> joint rad, rad/s and command re-encoding, exactly as drivers.mit.drive.MitBus."""
 
     def __init__(self, group: Any) -> None:
-        from drivers.mit.codec import ReplyFlavour, encode_command
+        from drivers.mit.codec import ReplyFlavour, encode_command, prepare
         from hil.buses import mit_flavour, mit_motors
 
         self.motors = mit_motors(group)
+        for m in self.motors:
+            prepare(m.ranges)  # the codec's tables: same results as the formulas, per frame far cheaper
         self.flavour = mit_flavour(group)
         self.damiao = self.flavour is ReplyFlavour.DAMIAO
         self.route = {(m.master_id, (m.motor_id & 0xF) if self.damiao else m.motor_id): i
