@@ -2,7 +2,8 @@
 
 The limit is physics: the sum of one cycle's frame times at the bitrate(s) (virtual_bus.timing,
 nominal stuffing as the hub models it) -- at 100 % load, no host latency. The achieved rate is
-found by bisection with short realtime runs; "sustains" = misses <= 0.1 %, no missing frame,
+found by bisection with short realtime runs; "sustains" = misses and missing frames <= 0.1 %
+of the cycles beyond what the machine took away in the same run (cyclictest beside the loop),
 and the run ended normally. Both are reported as achieved / limit, for each I/O schedule
 (hil.config [controller] io_schedule): "sequential" has the host's compute inside the chain
 of frames every cycle, "overlapped" computes while the bus carries the frames (one period
@@ -15,8 +16,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from hil.bench_common import config_variant, loop_numbers, machine_info, run_hil, write_json
-from hil.bench_loop import DEFAULT_PRIORITY, default_cpu
+from hil.bench_common import Cyclictest, config_variant, machine_info, write_json
+from hil.bench_loop import DEFAULT_PRIORITY, default_cpu, one_run
 from hil.config import HilConfig, load_config
 from virtual_bus.timing import duration_s, phase_bits
 
@@ -75,10 +76,25 @@ def bus_limit(cfg: HilConfig) -> dict[str, Any]:
 BENCH_CONTROLLER = "ismc"
 
 
-def sustains(loop: dict[str, Any]) -> bool:
-    """Misses and missing feedback frames both at most MAX_MISS_RATE of the cycles, normal end."""
-    return (loop["exit_code"] == 0 and loop["cycles"] > 0 and loop["miss_rate"] <= MAX_MISS_RATE
-            and loop["missing_frames"] <= MAX_MISS_RATE * loop["cycles"])
+def sustains(loop: dict[str, Any], n_joints: int = 3) -> bool:
+    """Misses and missing feedback frames both at most MAX_MISS_RATE of the cycles, normal end.
+
+    What the machine itself took away in the same run is not charged to the bus: the slots
+    cyclictest (beside the loop, same CPU and period, one priority above) lost to host stalls
+    are subtracted from the misses, and one missing frame per joint per such slot.
+    """
+    if loop["exit_code"] != 0 or loop["cycles"] <= 0:
+        return False
+    allowed = MAX_MISS_RATE * loop["cycles"]
+    lost = machine_lost_slots(loop)
+    missed = loop.get("missed", loop["miss_rate"] * loop["cycles"])
+    return missed - lost <= allowed and loop["missing_frames"] - lost * n_joints <= allowed
+
+
+def machine_lost_slots(loop: dict[str, Any]) -> int:
+    """Slots the floor (cyclictest in the same run) lost; 0 without it."""
+    floor = loop.get("cyclictest") or {}
+    return int(floor.get("lost_slots", 0)) if "error" not in floor else 0
 
 
 SCHEDULES = ("sequential", "overlapped")
@@ -90,8 +106,10 @@ def trial(config: str, root: Path, rate: float, *, duration_s: float, priority: 
     # transient exceed the 10 rad/s velocity limit (VELOCITY_LIMIT would end the trial, not the bus)
     variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate, controller=BENCH_CONTROLLER,
                              io_schedule=schedule)
-    loop = loop_numbers(run_hil(variant, root / f"{tag}-{rate:.0f}", duration_s=duration_s, priority=priority, cpu=cpu))
-    loop["sustained"] = sustains(loop)
+    loop = one_run(variant, root / f"{tag}-{rate:.0f}", duration_s=duration_s, rate_hz=rate, priority=priority,
+                   cpu=cpu, with_cyclictest=Cyclictest.available())
+    loop["machine_lost_slots"] = machine_lost_slots(loop)
+    loop["sustained"] = sustains(loop, len(load_config(variant).joints))
     return loop
 
 
@@ -109,7 +127,8 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
         trials.append(t)
         log(f"    {tag}: {rate:7.0f} Hz ({rate / limit:5.1%} of the limit): "
             f"{'sustained' if t['sustained'] else 'NOT sustained'} (missed {t['missed']}/{t['cycles']}, "
-            f"missing frames {t['missing_frames']}, late p99 {t['late_us']['p99']} µs, stop {t['stop_reason']})")
+            f"missing frames {t['missing_frames']}, machine lost {t['machine_lost_slots']} slots, "
+            f"late p99 {t['late_us']['p99']} µs, stop {t['stop_reason']})")
         return t["sustained"]
 
     lo, hi = 0.5 * limit, limit

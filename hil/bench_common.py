@@ -21,6 +21,8 @@ from typing import Any, Callable, Mapping
 
 from hil.errors import HilError
 
+#: cyclictest's histogram range (µs); later samples only show in its max
+HISTOGRAM_US = 20000
 CYCLICTEST_INSTALL_HINT = "cyclictest not found: install Debian's rt-tests (apt-get install -y rt-tests)"
 
 
@@ -168,7 +170,7 @@ class Cyclictest:
             return False
         self._dir = tempfile.mkdtemp(prefix="hil-ct-")
         loops = max(1, int(self.duration_s * 1e6 / self.interval_us))
-        args = ["cyclictest", "-m", "-q", f"-i{self.interval_us}", f"-l{loops}", "-h", "20000",
+        args = ["cyclictest", "-m", "-q", f"-i{self.interval_us}", f"-l{loops}", "-h", str(HISTOGRAM_US),
                 f"--json={self._dir}/ct.json"]
         if self.priority > 0:
             args.append(f"-p{self.priority}")
@@ -195,9 +197,19 @@ class Cyclictest:
             shutil.rmtree(self._dir, ignore_errors=True)
         hist = {int(k): int(v) for k, v in thread["histogram"].items()}
         stats = histogram_percentiles(hist, max_us=float(thread["max"]))
-        stats.update(cycles=int(thread["cycles"]), interval_us=self.interval_us, priority=self.priority,
-                     cpu=self.cpu, misses=sum(v for k, v in hist.items() if k > self.interval_us))
+        cycles = int(thread["cycles"])
+        stats.update(cycles=cycles, interval_us=self.interval_us, priority=self.priority,
+                     cpu=self.cpu, misses=sum(v for k, v in hist.items() if k > self.interval_us),
+                     lost_slots=lost_slots(hist, self.interval_us, overflows=cycles - sum(hist.values()),
+                                           histogram_us=HISTOGRAM_US))
         return stats
+
+
+def lost_slots(hist: Mapping[int, int], interval_us: int, *, overflows: int = 0, histogram_us: int) -> int:
+    """Whole periods a thread at cyclictest's priority lost to the machine: a wake-up L µs late
+    swallowed L // interval deadlines (a sample beyond the histogram counts as its edge)."""
+    lost = sum(count * (us // interval_us) for us, count in hist.items() if us >= interval_us)
+    return int(lost + max(0, overflows) * (histogram_us // interval_us))
 
 
 def histogram_percentiles(hist: Mapping[int, int], *, max_us: float) -> dict[str, float]:

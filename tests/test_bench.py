@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from hil.bench_bus import bus_limit, cycle_frames, sustains
-from hil.bench_common import config_variant, dump_toml, histogram_percentiles
+from hil.bench_common import config_variant, dump_toml, histogram_percentiles, lost_slots
 from hil.cli import main
 from hil.config import load_config
 
@@ -67,6 +67,21 @@ def test_sustains_needs_few_missing_frames_and_few_misses() -> None:
     assert not sustains(ok | {"missing_frames": 11})
     assert not sustains(ok | {"miss_rate": 0.0011})
     assert not sustains(ok | {"exit_code": 13})
+
+
+def test_sustains_does_not_charge_the_bus_with_what_the_machine_lost() -> None:
+    stalled = {"exit_code": 0, "cycles": 10000, "missed": 25, "miss_rate": 0.0025, "missing_frames": 40}
+    assert not sustains(stalled)
+    floor = {"cyclictest": {"lost_slots": 15, "p99": 40}}
+    assert sustains(stalled | floor)  # 25 - 15 misses, 40 - 15 x 3 missing frames: within 10
+    assert not sustains(stalled | {"cyclictest": {"lost_slots": 14}})
+    assert not sustains(stalled | {"cyclictest": {"error": "failed", "lost_slots": 15}})
+
+
+def test_lost_slots_counts_whole_periods_from_the_histogram() -> None:
+    hist = {30: 900, 999: 50, 1000: 3, 2500: 2, 9800: 1}
+    assert lost_slots(hist, 1000, histogram_us=20000) == 3 + 2 * 2 + 9
+    assert lost_slots(hist, 1000, overflows=2, histogram_us=20000) == 16 + 2 * 20
 
 
 def test_bench_loop_writes_the_report(tmp_path: Path) -> None:
