@@ -123,9 +123,6 @@ def _ab4_coefficients(h: float) -> tuple[np.ndarray, ...]:
 #: Integration methods of :class:`ArmPlant` (``method=``).
 INTEGRATORS = ("rk4", "ab4")
 
-_LOCAL = pin.Convention.LOCAL  # aba's default, passed explicitly: Boost.Python's default-argument path costs ~1 µs a call
-
-
 def _as_vector(name: str, value: Sequence[float] | np.ndarray, n: int) -> np.ndarray:
     arr = np.array(value, dtype=float).reshape(-1)
     if arr.size != n:
@@ -291,7 +288,7 @@ class ArmPlant:
         Two bases alternate: the update of one sub-step is written straight into the (q, v)
         rows of the other. Returns the final [q, v] (a view into the workspace).
         """
-        aba, model, data, dot, local = pin.aba, self._pin_model, self._pin_data, np.dot, _LOCAL
+        aba, model, data, dot = pin.aba, self._pin_model, self._pin_data, np.dot
         c2, c3, c4, cf = _rk4_coefficients(h)
         (b0, b1), (s2, s3, s4) = self._bases, self._stages
         b0[0] = q
@@ -305,13 +302,13 @@ class ArmPlant:
             for k in range(n_sub):
                 basis, bq, bv, nxt = sides[k & 1]
                 u0, um, u1 = rows[2 * k], rows[2 * k + 1], rows[2 * k + 2]
-                basis[2] = aba(model, data, bq, bv, u0, local)
+                basis[2] = aba(model, data, bq, bv, u0)
                 dot(c2, basis, out=s2)
-                basis[3] = aba(model, data, s2q, s2v, um, local)
+                basis[3] = aba(model, data, s2q, s2v, um)
                 dot(c3, basis, out=s3)
-                basis[4] = aba(model, data, s3q, s3v, um, local)
+                basis[4] = aba(model, data, s3q, s3v, um)
                 dot(c4, basis, out=s4)
-                basis[5] = aba(model, data, s4q, s4v, u1, local)
+                basis[5] = aba(model, data, s4q, s4v, u1)
                 dot(cf, basis, out=nxt)
         except (ValueError, RuntimeError) as err:
             raise PlantError(f"ABA failed at t={self._t:.6f} s: {err}") from err
@@ -329,7 +326,7 @@ class ArmPlant:
         40. Same sub-step h as RK4 (ISMC.md: ≤ 0.1 ms); its accuracy against RK4 is checked in
         tests/test_arm.py.
         """
-        aba, model, data, dot, local = pin.aba, self._pin_model, self._pin_data, np.dot, _LOCAL
+        aba, model, data, dot = pin.aba, self._pin_model, self._pin_data, np.dot
         c2, c3, c4, cf = _rk4_coefficients(h)
         ab = _ab4_coefficients(h)
         (b0, b1), (s2, s3, s4) = self._bases, self._stages
@@ -345,21 +342,21 @@ class ArmPlant:
             for k in range(3):
                 basis, bq, bv, nxt = sides[k & 1]
                 u0, um, u1 = rows[2 * k], rows[2 * k + 1], rows[2 * k + 2]
-                a1 = basis[2] = aba(model, data, bq, bv, u0, local)
+                a1 = basis[2] = aba(model, data, bq, bv, u0)
                 hv[k][...] = bv
                 ha[k][...] = a1
                 dot(c2, basis, out=s2)
-                basis[3] = aba(model, data, s2q, s2v, um, local)
+                basis[3] = aba(model, data, s2q, s2v, um)
                 dot(c3, basis, out=s3)
-                basis[4] = aba(model, data, s3q, s3v, um, local)
+                basis[4] = aba(model, data, s3q, s3v, um)
                 dot(c4, basis, out=s4)
-                basis[5] = aba(model, data, s4q, s4v, u1, local)
+                basis[5] = aba(model, data, s4q, s4v, u1)
                 dot(cf, basis, out=nxt)
             hstate[...] = sides[1][0][0:2]  # after three sub-steps the state is in basis 1
             for k in range(3, n_sub):
                 slot = k & 3
                 hv[slot][...] = hv_now
-                ha[slot][...] = aba(model, data, hq, hv_now, rows[2 * k], local)
+                ha[slot][...] = aba(model, data, hq, hv_now, rows[2 * k])
                 dot(ab[slot], hist, out=out)
                 hstate += out
         except (ValueError, RuntimeError) as err:
