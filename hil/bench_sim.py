@@ -6,6 +6,10 @@ neighbours). The same run splits the time into its two parts, measured separatel
 recorded trajectory: the controller's steps alone and the plant's RK4 sub-steps alone, so a
 slow simulation says which half to optimise. The load average is printed beside the numbers
 because on a shared 2-vCPU VM it moves them by 2-3x.
+
+Each scenario is run with every plant integrator asked for (default both): "rk4" (ISMC.md's
+RK4 on ABA, 40 ABA calls per 1 ms tick, what the plant emulator runs) and "ab4" (same 0.1 ms
+sub-step, RK4 start then Adams–Bashforth: 19 calls; accuracy in tests/test_arm.py).
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ from hil.scenario import load_scenario
 from hil.sim import SimOptions, build_controller, controller_overrides, run_sim
 
 DEFAULT_SCENARIOS = ("paper2dof", "arm3dof", "arm3dof_load")
+DEFAULT_INTEGRATORS = ("rk4", "ab4")
 
 
 def _machine() -> dict[str, Any]:
@@ -32,13 +37,14 @@ def _machine() -> dict[str, Any]:
             "loadavg_1m": os.getloadavg()[0]}
 
 
-def _split(scenario: Any, controller: str | None, result: Any) -> tuple[float, float]:
+def _split(scenario: Any, controller: str | None, result: Any, integrator: str = "rk4") -> tuple[float, float]:
     """(controller-only s, plant-only s) replaying the run's own measurements and torques."""
     s = scenario
     name, overrides = controller_overrides(s, controller, {})
     ctrl = build_controller(s, name, overrides)
     ref = scenario_reference(s)
     plant = build_plant(s)
+    plant.method = integrator
     qs, dqs = [], []
     t0 = time.perf_counter()
     for k in range(result.t.size):  # plant alone, same torques (two state copies per tick included)
@@ -55,16 +61,18 @@ def _split(scenario: Any, controller: str | None, result: Any) -> tuple[float, f
 
 
 def bench_sim(scenarios: tuple[str, ...] = DEFAULT_SCENARIOS, controller: str | None = None, duration_s: float = 5.0,
-              repeat: int = 2) -> dict[str, Any]:
+              repeat: int = 2, integrators: tuple[str, ...] = DEFAULT_INTEGRATORS) -> dict[str, Any]:
     rows = []
-    for name in scenarios:
+    for name, integrator in ((n, i) for n in scenarios for i in integrators):
         s = load_scenario(name)
-        runs = [run_sim(s, controller, {}, SimOptions(duration_s=duration_s), metrics=False) for _ in range(repeat)]
+        opts = SimOptions(duration_s=duration_s, integrator=integrator)
+        runs = [run_sim(s, controller, {}, opts, metrics=False) for _ in range(repeat)]
         best = min(runs, key=lambda r: r.wall_s)
-        ctrl_s, plant_s = _split(s, controller, best)
+        ctrl_s, plant_s = _split(s, controller, best, integrator)
         simulated = best.t.size * s.dt
         rows.append({
-            "scenario": s.name, "controller": best.controller, "n_joints": s.n_joints, "simulated_s": simulated,
+            "scenario": s.name, "controller": best.controller, "integrator": integrator, "n_joints": s.n_joints,
+            "simulated_s": simulated,
             "wall_s": best.wall_s, "wall_s_all": [r.wall_s for r in runs], "realtime_factor": simulated / best.wall_s,
             "controller_us_per_tick": 1e6 * ctrl_s / best.t.size, "plant_us_per_tick": 1e6 * plant_s / best.t.size,
             "substeps_per_tick": int(np.ceil(s.dt / s.plant_substep_s - 1e-9)),
@@ -76,16 +84,18 @@ def print_report(rep: dict[str, Any]) -> None:
     m = rep["machine"]
     print(f"hil bench sim: {rep['duration_s']:g} s simulated per run, best of {rep['repeat']}; "
           f"{m['cpus']} CPUs, load average {m['loadavg_1m']:.2f}")
-    print(f"{'scenario':<14}{'controller':<12}{'dof':>4}{'x real time':>13}{'wall [s]':>10}"
+    print(f"{'scenario':<14}{'controller':<12}{'plant':<6}{'dof':>4}{'x real time':>13}{'wall [s]':>10}"
           f"{'ctrl [us/tick]':>16}{'plant [us/tick]':>17}{'substeps':>10}")
     for r in rep["rows"]:
-        print(f"{r['scenario']:<14}{r['controller']:<12}{r['n_joints']:>4}{r['realtime_factor']:>13.2f}{r['wall_s']:>10.2f}"
+        print(f"{r['scenario']:<14}{r['controller']:<12}{r.get('integrator', 'rk4'):<6}{r['n_joints']:>4}"
+              f"{r['realtime_factor']:>13.2f}{r['wall_s']:>10.2f}"
               f"{r['controller_us_per_tick']:>16.1f}{r['plant_us_per_tick']:>17.1f}{r['substeps_per_tick']:>10}")
 
 
 def _cmd(args: argparse.Namespace) -> int:
     scenarios = tuple(x.strip() for x in args.scenarios.split(",") if x.strip())
-    rep = bench_sim(scenarios, args.controller, args.duration, args.repeat)
+    integrators = tuple(x.strip() for x in args.integrators.split(",") if x.strip())
+    rep = bench_sim(scenarios, args.controller, args.duration, args.repeat, integrators)
     print_report(rep)
     if args.json:
         Path(args.json).write_text(json.dumps(rep, indent=1))
@@ -99,5 +109,7 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", default=None, help="registry name (default: each scenario's)")
     p.add_argument("--duration", type=float, default=5.0, help="simulated seconds per run (default %(default)s)")
     p.add_argument("--repeat", type=int, default=2, help="runs per scenario, best reported (default %(default)s)")
+    p.add_argument("--integrators", default=",".join(DEFAULT_INTEGRATORS),
+                   help="plant integrators to time, comma-separated (default: %(default)s)")
     p.add_argument("--json", default=None, help="write the report here")
     p.set_defaults(func=_cmd)

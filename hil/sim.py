@@ -27,6 +27,7 @@ from controller.registry import make_controller, params_dict
 from hil.errors import HilError
 from hil.plant_main import build_plant, scenario_reference
 from hil.scenario import Scenario, load_scenario
+from virtual_bus.arm import INTEGRATORS
 from virtual_bus.errors import VirtualBusError
 
 Override = float | list[float] | str
@@ -48,6 +49,10 @@ class SimOptions:
     torque_limit: applied torque is clipped to ±this [N·m] (None: the plant URDF's effort limits,
       what the drives would enforce).
     duration_s: None = the scenario's; substep_s: None = the scenario's plant sub-step.
+    integrator: the plant's method (virtual_bus.arm.INTEGRATORS): "rk4" (ISMC.md's RK4 on ABA,
+      the default and what the plant emulator runs) or "ab4" (same sub-step, RK4 start then
+      Adams–Bashforth: 19 instead of 40 ABA calls per 1 ms tick; per-tick difference from RK4
+      ~1e-11 rad/s; accuracy against RK4 in tests/test_arm.py and tests/test_sim.py).
     """
 
     duration_s: float | None = None
@@ -57,6 +62,7 @@ class SimOptions:
     tau_quantum: float | Sequence[float] = 0.0
     torque_limit: float | Sequence[float] | None = None
     substep_s: float | None = None
+    integrator: str = "rk4"
 
     def __post_init__(self) -> None:
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
@@ -65,6 +71,8 @@ class SimOptions:
             raise SimError(f"delay_periods must be an integer in [0, 100], got {self.delay_periods!r}")
         if self.substep_s is not None and not (1e-6 <= self.substep_s <= 1e-4):
             raise SimError(f"substep_s must be in [1e-6, 1e-4] s (ISMC.md: plant step <= 0.1 ms), got {self.substep_s}")
+        if self.integrator not in INTEGRATORS:
+            raise SimError(f"integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
         for name in ("q_quantum", "dq_quantum", "tau_quantum"):
             arr = np.asarray(getattr(self, name), dtype=float)
             if not (np.all(np.isfinite(arr)) and np.all(arr >= 0.0)):
@@ -218,6 +226,7 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
     plant = build_plant(s)
     if opts.substep_s is not None:
         plant.substep_s = float(opts.substep_s)
+    plant.method = opts.integrator
     n, dt = s.n_joints, s.dt
     reference = scenario_reference(s)
     duration = opts.duration_s if opts.duration_s is not None else s.duration_s
@@ -230,33 +239,40 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
     tau_quantum = _per_joint("tau_quantum", opts.tau_quantum, n) if np.any(np.asarray(opts.tau_quantum)) else None
 
     rows = {key: np.full((ticks, n), np.nan) for key in ("q", "q_d", "e", "s", "k", "integral", "tau")}
+    q_rows, qd_rows, tau_rows = rows["q"], rows["q_d"], rows["tau"]
+    e_rows, s_rows, k_rows, i_rows = rows["e"], rows["s"], rows["k"], rows["integral"]
     t_axis = np.arange(ticks) * dt
+    refs = reference.table(t_axis)  # the same numbers as reference.at(t) tick by tick
+    neg_limit = -limit
     pending = [np.zeros(n)] * opts.delay_periods  # torques on their way to the drives
     state = ctrl.initial_state()
+    step, advance_to, isfinite, maximum, minimum = ctrl.step, plant.advance_to, np.isfinite, np.maximum, np.minimum
     failure: str | None = None
     started = time.perf_counter()
     done = ticks
     for k in range(ticks):
-        t = float(t_axis[k])
         q, dq = plant.q, plant.dq
-        ref = reference.at(t)
-        meas = Measurement(_quantize(q, q_quantum), _quantize(dq, dq_quantum))
+        ref = refs[k]
+        meas = Measurement(q if q_quantum is None else _quantize(q, q_quantum),
+                           dq if dq_quantum is None else _quantize(dq, dq_quantum))
         try:
-            tau_ctrl, state = ctrl.step(state, meas, ref, dt)
+            tau_ctrl, state = step(state, meas, ref, dt)
         except ControllerError as err:
-            failure, done = f"controller failed at t={t:.4f} s: {err}", k
+            failure, done = f"controller failed at t={float(t_axis[k]):.4f} s: {err}", k
             break
-        if not np.all(np.isfinite(tau_ctrl)):
-            failure, done = f"controller torque became non-finite at t={t:.4f} s", k
+        if not isfinite(tau_ctrl).all():
+            failure, done = f"controller torque became non-finite at t={float(t_axis[k]):.4f} s", k
             break
-        tau_cmd = np.clip(tau_ctrl, -limit, limit)
-        rows["q"][k], rows["q_d"][k], rows["tau"][k] = q, ref.q, tau_cmd
-        rows["e"][k], rows["s"][k], rows["k"][k], rows["integral"][k] = state.e, state.s, state.k, state.integral
+        tau_cmd = tau_rows[k]  # np.clip(tau_ctrl, -limit, limit), without its Python wrapper
+        maximum(tau_ctrl, neg_limit, out=tau_cmd)
+        minimum(tau_cmd, limit, out=tau_cmd)
+        q_rows[k], qd_rows[k] = q, ref.q
+        e_rows[k], s_rows[k], k_rows[k], i_rows[k] = state.e, state.s, state.k, state.integral
         if pending:
             pending.append(tau_cmd)
             tau_cmd = pending.pop(0)
         try:
-            plant.advance_to((k + 1) * dt, _quantize(tau_cmd, tau_quantum))
+            advance_to((k + 1) * dt, tau_cmd if tau_quantum is None else _quantize(tau_cmd, tau_quantum))
         except VirtualBusError as err:
             failure, done = f"plant diverged: {err}", k + 1
             break
@@ -264,7 +280,7 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
     series = {key: value[:done] for key, value in rows.items()}
     result = SimResult(
         scenario=s.name, controller=name, label=label or name, params=params_dict(ctrl), dt=dt, t=t_axis[:done],
-        options={**opts.to_dict(), "substep_s": plant.substep_s, "torque_limit": [float(x) for x in limit]},
+        options={**opts.to_dict(), "substep_s": plant.substep_s, "integrator": plant.method, "torque_limit": [float(x) for x in limit]},
         wall_s=wall, failure=failure, **series,
     )
     if metrics:

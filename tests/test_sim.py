@@ -162,3 +162,29 @@ def test_cli_errors_are_one_line_and_non_zero(capsys, argv, needle):
 def test_cli_unknown_scenario(capsys):
     assert main(["sim", "no_such_scenario"]) != 0
     assert "no such file or shipped scenario" in capsys.readouterr().err
+
+
+def test_ab4_integrator_is_as_accurate_as_rk4_in_closed_loop(paper) -> None:
+    """SimOptions(integrator="ab4") (19 instead of 40 ABA calls per tick, same 0.1 ms sub-step)
+    against ISMC.md's RK4, both judged by RK4 at a 10x finer sub-step, in closed loop through
+    the disturbance's 0.5 N·m step at 5 s.
+
+    Before the step the two agree to ~1e-11 rad (ab4's own error, measured 1e-11). At 5 s the
+    step falls on a tick boundary: RK4's last stage of the tick before samples D(5 s) and lets
+    h/6 of the step leak into it, ab4 (which samples only sub-step starts) does not, and the
+    law's discontinuous boost sgn(|e| − δ) amplifies either difference to ~1e-7 rad; there
+    ab4 is the closer one (measured 2e-8 vs 2e-7 rad)."""
+    opts = dict(duration_s=5.2)
+    fine = run_sim(paper, None, {}, SimOptions(**opts, substep_s=1e-5))
+    rk4 = run_sim(paper, None, {}, SimOptions(**opts))
+    ab4 = run_sim(paper, None, {}, SimOptions(**opts, integrator="ab4"))
+    assert rk4.options["integrator"] == "rk4" and ab4.options["integrator"] == "ab4"
+    assert ab4.failure is None and ab4.t.size == rk4.t.size
+    before = rk4.t < 5.0
+    assert np.max(np.abs(ab4.q[before] - rk4.q[before])) < 1e-10
+    err_ab4, err_rk4 = np.max(np.abs(ab4.q - fine.q)), np.max(np.abs(rk4.q - fine.q))
+    assert err_ab4 <= err_rk4 and err_ab4 < 1e-7
+    for key in ("rms_err_ss", "max_err_ss", "tv_per_s", "K_mean_ss", "u_rms"):  # fidelity allows 1e-2
+        np.testing.assert_allclose(ab4.metrics[key], fine.metrics[key], rtol=1e-4, err_msg=key)
+    with pytest.raises(SimError, match="integrator"):
+        SimOptions(integrator="euler")
