@@ -246,7 +246,7 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
     neg_limit = -limit
     pending = [np.zeros(n)] * opts.delay_periods  # torques on their way to the drives
     state = ctrl.initial_state()
-    step, advance_to, isfinite, maximum, minimum = ctrl.step, plant.advance_to, np.isfinite, np.maximum, np.minimum
+    step, advance_to, maximum, minimum = ctrl.step, plant.advance_to, np.maximum, np.minimum
     failure: str | None = None
     started = time.perf_counter()
     done = ticks
@@ -260,7 +260,7 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
         except ControllerError as err:
             failure, done = f"controller failed at t={float(t_axis[k]):.4f} s: {err}", k
             break
-        if not isfinite(tau_ctrl).all():
+        if not all(map(math.isfinite, tau_ctrl.tolist())):  # np.isfinite(...).all(), without its wrapper
             failure, done = f"controller torque became non-finite at t={float(t_axis[k]):.4f} s", k
             break
         tau_cmd = tau_rows[k]  # np.clip(tau_ctrl, -limit, limit), without its Python wrapper

@@ -123,6 +123,11 @@ def _ab4_coefficients(h: float) -> tuple[np.ndarray, ...]:
 #: Integration methods of :class:`ArmPlant` (``method=``).
 INTEGRATORS = ("rk4", "ab4")
 
+def _finite(arr: np.ndarray) -> bool:
+    """np.isfinite(arr).all() for small arrays at a fifth of its cost (no Python-level wrapper)."""
+    return all(map(math.isfinite, arr.ravel().tolist()))
+
+
 def _as_vector(name: str, value: Sequence[float] | np.ndarray, n: int) -> np.ndarray:
     arr = np.array(value, dtype=float).reshape(-1)
     if arr.size != n:
@@ -170,6 +175,7 @@ class ArmPlant:
         if method not in INTEGRATORS:
             raise PlantError(f"method must be one of {', '.join(INTEGRATORS)}, got {method!r}")
         self.method = method
+        self._shape = (n,)
         # Preallocated workspace: two RK4 bases [q, v, a1..a4] used in turn, the stage states,
         # and the Adams–Bashforth history [q, v, v_0..v_3, a_0..a_3] (ring of four slots).
         self._bases = (np.zeros((6, n)), np.zeros((6, n)))
@@ -232,7 +238,10 @@ class ArmPlant:
         The state is committed only if it stays finite.
         :raises PlantError: non-finite or wrong-size τ, negative duration, non-finite result.
         """
-        tau = _as_vector("tau", tau, self.n_joints)
+        if type(tau) is np.ndarray and tau.dtype == np.float64 and tau.shape == self._shape and _finite(tau):
+            tau = tau.copy()  # the hot path (simulator, emulator): a finite float vector already
+        else:
+            tau = _as_vector("tau", tau, self.n_joints)
         if not (math.isfinite(duration) and duration >= 0.0):
             raise PlantError(f"duration must be finite and >= 0, got {duration}")
         if duration == 0.0:
@@ -244,7 +253,7 @@ class ArmPlant:
             final = self._integrate_ab4(self._q, self._dq, tau, inputs, h, n_sub)
         else:
             final = self._integrate(self._q, self._dq, tau, inputs, h, n_sub)
-        if not np.isfinite(final).all():
+        if not _finite(final):
             q, dq = final[0], final[1]
             raise PlantError(
                 f"plant state became non-finite between t={self._t:.6f} s and t={self._t + duration:.6f} s "
