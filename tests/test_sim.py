@@ -188,3 +188,15 @@ def test_ab4_integrator_is_as_accurate_as_rk4_in_closed_loop(paper) -> None:
         np.testing.assert_allclose(ab4.metrics[key], fine.metrics[key], rtol=1e-4, err_msg=key)
     with pytest.raises(SimError, match="integrator"):
         SimOptions(integrator="euler")
+
+
+def test_bench_sim_reports_the_split_for_each_integrator(capsys) -> None:
+    """A smoke run of `hil bench sim` (numbers are measurements, never asserted on)."""
+    from hil.bench_sim import bench_sim, print_report
+
+    rep = bench_sim(("paper2dof",), None, 0.02, 1)
+    assert [r["integrator"] for r in rep["rows"]] == ["rk4", "ab4"]
+    for r in rep["rows"]:
+        assert r["controller_us_per_tick"] > 0.0 and r["plant_us_per_tick"] > 0.0 and r["realtime_factor"] > 0.0
+    print_report(rep)
+    assert "ab4" in capsys.readouterr().out
