@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import threading
 import time
+import uuid
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
-from drivers.cia402 import Cia402Bus, Cia402Joint
+from drivers.cia402 import Cia402Bus, Cia402Joint, codec
 from drivers.scaling import JointScaling
 from hil.plant_main import build_plant
 from hil.scenario import load_scenario
@@ -85,3 +87,57 @@ def test_two_buses_served_from_one_thread(tmp_path: Path, clock: str) -> None:
                 emulator.close()
             for b in dev_buses + host_buses:
                 b.shutdown()
+
+
+def test_realtime_two_sync_buses_answer_first_and_integrate_once_both_answered() -> None:
+    """Each SYNC is answered at once from the arm as integrated so far; the period is integrated
+    after the second bus answered, from the first SYNC (the cycle boundary)."""
+    plant = build_plant(load_scenario(CONFIGS / "scenarios" / "arm3dof.toml"))
+    layout = [((0,), (1,)), ((1, 2), (2, 3))]
+    pairs, emulated, hosts = [], [], []
+    try:
+        for indices, nodes in layout:
+            channel = f"emu2-{uuid.uuid4().hex}"
+            dev, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+            pairs.append((dev, host))
+            joints = [Cia402Joint(f"joint{i + 1}", n, SCALING) for i, n in zip(indices, nodes)]
+            tx = SilenceableBus(dev)
+            emulated.append(EmulatedBus(bus=dev, group=Cia402DeviceGroup(tx, joints), indices=indices, silencer=tx))
+            hosts.append(Cia402Bus(host, joints, name=channel))
+        emulator = Emulator(plant, emulated, clock="realtime", period_s=1e-3)
+        thread = threading.Thread(target=emulator.run, daemon=True)
+        thread.start()
+        try:
+            for host in hosts:
+                host.start(timeout=5.0)
+            for _ in range(3):  # the first SYNC with the drives enabled starts the arm's clock
+                for host in hosts:
+                    host.begin_cycle()
+                for host in hosts:
+                    assert host.collect(time.monotonic() + 1.0) == 0
+                    host.send_torques(np.zeros(len(host.statuses())))
+        finally:
+            emulator.stop()
+            thread.join(timeout=5)
+        assert not thread.is_alive() and emulator._released
+        for _, host_bus in pairs:
+            while host_bus.recv(0.0) is not None:
+                pass
+        sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+        t_sync = emulator._t0 + plant.t + 2e-3  # SYNC two periods after the arm's time
+        t_before, q_before = plant.t, plant.q
+        emulator.handle(emulated[0], sync, t_sync)
+        (first,) = [m for m in iter(lambda: pairs[0][1].recv(0.0), None) if m.arbitration_id == 0x181]
+        assert plant.t == t_before  # answered, not integrated: the other bus has not answered yet
+        emulator.handle(emulated[1], sync, t_sync + 50e-6)
+        second = {m.arbitration_id: m for m in iter(lambda: pairs[1][1].recv(0.0), None)}
+        assert {0x182, 0x183} <= set(second)
+        # both buses sampled the same arm state, and the arm then ran to the first SYNC + a period
+        state = [codec.decode_tpdo1(m.arbitration_id, m.data).position_counts
+                 for m in (first, second[0x182], second[0x183])]
+        assert state == [SCALING.rad_to_counts(float(q)) for q in q_before]
+        assert plant.t == pytest.approx(t_sync - emulator._t0 + 1e-3, abs=1e-9)
+    finally:
+        for dev, host in pairs:
+            dev.shutdown()
+            host.shutdown()

@@ -4,6 +4,8 @@ Two clocks (DESIGN.md §2): `realtime` integrates the arm to wall-clock time at 
 trigger (SYNC for CiA 402, a complete command round for MIT) and before every torque change;
 `lockstep` advances exactly one period per trigger, so a run is deterministic and as fast
 as the controller. The arm is held (brakes on) until the controller starts cycling.
+In realtime, a SYNC is answered first (from the arm as integrated so far) and the next period
+is integrated once every SYNC bus answered the cycle's SYNC, while the controller computes.
 """
 from __future__ import annotations
 
@@ -119,8 +121,18 @@ class Emulator:
         sync_buses = [eb for eb in self.buses if _uses_sync(eb)]
         #: the bus whose SYNC marks the cycle; None when no bus uses SYNC (MIT rounds do)
         self._primary: EmulatedBus | None = sync_buses[0] if sync_buses else None
-        #: realtime with one SYNC bus: integrate each period right after answering its SYNC
-        self._predict = clock == "realtime" and len(sync_buses) == 1
+        self._sync_buses = sync_buses
+        #: realtime: every SYNC is answered at once, and each period is integrated right after
+        #: every SYNC bus answered its SYNC of the cycle
+        self._predict = clock == "realtime" and bool(sync_buses)
+        #: SYNC buses (by position in self.buses) answered since the last integration, and the
+        #: wall clock of the first of those SYNCs (the cycle boundary)
+        self._answered: set[int] = set()
+        self._key = {id(eb): i for i, eb in enumerate(self.buses)}
+        self._cycle_start = 0.0
+        #: per bus: snapshot its drives' torques into self._held (on_sync's `sampled`)
+        self._hold = [self._hold_torques if self._whole else self._holder(eb, ix)
+                      for eb, ix in zip(self.buses, self._ix)]
         self._publish_state()
 
     def stop(self) -> None:
@@ -153,6 +165,14 @@ class Emulator:
 
     def _hold_torques(self) -> None:
         self._held[:] = self._torques()
+
+    def _holder(self, eb: EmulatedBus, ix: np.ndarray) -> Callable[[], None]:
+        held, group = self._held, eb.group
+
+        def hold() -> None:
+            held[ix] = group.torques()
+
+        return hold
 
     def _publish_state(self) -> None:
         q, dq = self.plant.q, self.plant.dq  # copies
@@ -232,16 +252,32 @@ class Emulator:
             self.on_trigger(self.plant.t)
 
     def _answer_then_integrate(self, eb: EmulatedBus, now: float) -> None:
-        """Realtime SYNC on the only SYNC bus: the drives answer at once with the arm as
-        integrated so far (a drive samples in microseconds; a plant step takes longer), then the
-        arm catches up with the wall clock on the torque that held until this SYNC, and the next
-        period is integrated on the torque just latched, while the controller computes.
+        """Realtime SYNC: the drives answer at once with the arm as integrated so far (a drive
+        samples in microseconds; a plant step takes longer). Once every SYNC bus answered its
+        SYNC of this cycle (at once with one bus), the arm catches up with the cycle boundary
+        (the first of those SYNCs) on the torques that held until each bus's SYNC, and the next
+        period is integrated on the torques just latched, while the controller computes.
 
-        The group snapshots the held torques (`_hold_torques`) after its TPDOs went out and
+        A bus's group snapshots its held torques (`sampled`) after its TPDOs went out and
         before it applies the latched RPDOs: the same values as before on_sync, off the path
-        from the SYNC to the first TPDO."""
-        eb.group.on_sync(self.device_time(now), self._hold_torques)
-        target = now - self._t0
+        from the SYNC to the first TPDO. A SYNC bus that answers twice before the others did
+        (another bus went quiet) closes the cycle first, integrating before it answers."""
+        key = self._key[id(eb)]
+        if key in self._answered:
+            self._integrate_cycle()
+        if not self._answered:
+            self._cycle_start = now
+        eb.group.on_sync(self.device_time(now), self._hold[key])
+        self._answered.add(key)
+        if len(self._answered) == len(self._sync_buses):
+            self._integrate_cycle()
+
+    def _integrate_cycle(self) -> None:
+        for key, (eb, ix) in enumerate(zip(self.buses, self._ix)):
+            if key not in self._answered:  # no SYNC this cycle: nothing was latched
+                self._held[ix] = eb.group.torques()
+        self._answered.clear()
+        target = self._cycle_start - self._t0
         if target > self.plant.t:
             self._move(target - self.plant.t, self._held)
         self.stats.triggers += 1
@@ -259,7 +295,7 @@ class Emulator:
         if eb.group.is_sync(msg):
             # with several SYNC buses, the first one's SYNC is the cycle boundary; the others
             # only make their drives sample the (already advanced) arm
-            if eb is self._primary and self._predict and self._released:
+            if self._predict and self._released:
                 self._answer_then_integrate(eb, now)
                 return
             if eb is self._primary:
