@@ -191,3 +191,26 @@ def test_sync_sends_every_drives_tpdos_in_drive_order_sampled_before_the_latched
     for i, data in frames[1::2]:
         assert data == statusword + (0).to_bytes(2, "little", signed=True)  # torque before this SYNC's RPDO
     assert group.torques().tolist() == [SCALING.permille_to_torque(100 * n) for n in (1, 2, 3)]
+
+
+@settings(max_examples=80, deadline=None)
+@given(position=st.integers(-(2**31), 2**31 - 1), velocity=st.integers(-(2**31), 2**31 - 1),
+       permille=st.integers(-32768, 32767), state=st.sampled_from(list(State402)),
+       command=st.tuples(st.integers(0, 0xFFFF), st.integers(-32768, 32767)))
+def test_default_mapping_bytes_are_the_host_codecs(position, velocity, permille, state, command) -> None:
+    """The drive's compiled TPDO1/TPDO2/RPDO1 and the host's codec agree bit for bit."""
+    from drivers.cia402.statemachine import statusword_for
+
+    channel = f"fastpath-{uuid.uuid4().hex}"
+    with can.Bus(interface="virtual", channel=channel) as host, can.Bus(interface="virtual", channel=channel) as dev:
+        _, _, drive = one_drive((host, dev))
+        drive.compile_pdos()
+        tpdo1, tpdo2 = drive.tpdos[0], drive.tpdos[1]
+        rpdo1 = drive.rpdos[0]
+        assert tpdo1.fast is not None and tpdo2.fast is not None and rpdo1.fast is not None
+        drive.position_counts, drive.velocity_counts, drive.applied_permille, drive.state = (
+            position, velocity, permille, state)
+        assert drive.pack_tpdo(tpdo1) == codec.encode_tpdo1(position, velocity)
+        assert drive.pack_tpdo(tpdo2) == codec.encode_tpdo2(statusword_for(state), permille)
+        drive._apply_rpdo(rpdo1, codec.encode_rpdo1(*command))
+        assert (drive.controlword, drive.target_permille) == command
