@@ -13,6 +13,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import cycle, islice
 
 import numpy as np
 import pinocchio as pin
@@ -188,6 +189,8 @@ class ArmPlant:
         self._ab_views = (hist, [hist[2 + i] for i in range(4)], [hist[6 + i] for i in range(4)], hist[0:2], hist[0],
                           hist[1], np.zeros((2, n)))
         self._input_key: tuple[float, int] | None = None
+        self._input_buf = np.empty((0, n))
+        self._input_triples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     @property
     def t(self) -> float:
@@ -272,7 +275,8 @@ class ArmPlant:
         key = (h, n_sub)
         if self._input_key != key:  # one entry: the simulator's ticks all have the same (h, n_sub)
             self._half_steps = 0.5 * h * np.arange(2 * n_sub + 1)
-            self._input_buf = np.empty((2 * n_sub + 1, self.n_joints))
+            self._input_buf = buf = np.empty((2 * n_sub + 1, self.n_joints))
+            self._input_triples = [(buf[2 * k], buf[2 * k + 1], buf[2 * k + 2]) for k in range(n_sub)]
             self._input_key = key
         times = self._t + self._half_steps
         if type(self.disturbance) is ScenarioDisturbance:  # known finite: no check, no temporaries
@@ -285,6 +289,15 @@ class ArmPlant:
         if d.shape != (times.size, self.n_joints) or not np.all(np.isfinite(d)):
             raise PlantError(f"disturbance must give {self.n_joints} finite values per instant, got shape {d.shape}")
         return tau - d
+
+    def _triples(self, tau: np.ndarray, inputs: np.ndarray | None, n_sub: int) -> list[tuple[np.ndarray, ...]]:
+        """(u at the start, middle and end of each sub-step): views made once per (h, n_sub)
+        when ``inputs`` is the reused buffer of :meth:`_stage_inputs`."""
+        if inputs is None:
+            return [(tau, tau, tau)] * n_sub
+        if inputs is self._input_buf:
+            return self._input_triples
+        return [(inputs[2 * k], inputs[2 * k + 1], inputs[2 * k + 2]) for k in range(n_sub)]
 
     def _integrate(
         self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, inputs: np.ndarray | None, h: float, n_sub: int
@@ -305,12 +318,9 @@ class ArmPlant:
         b0[2:] = 0.0  # a failed (non-finite) advance must not leak NaN through 0·NaN
         b1[2:] = 0.0
         s2q, s2v, s3q, s3v, s4q, s4v = self._stage_views
-        rows = [tau] * (2 * n_sub + 1) if inputs is None else list(inputs)
         sides = self._sides
         try:
-            for k in range(n_sub):
-                basis, bq, bv, nxt = sides[k & 1]
-                u0, um, u1 = rows[2 * k], rows[2 * k + 1], rows[2 * k + 2]
+            for (u0, um, u1), (basis, bq, bv, nxt) in zip(self._triples(tau, inputs, n_sub), cycle(sides)):
                 basis[2] = aba(model, data, bq, bv, u0)
                 dot(c2, basis, out=s2)
                 basis[3] = aba(model, data, s2q, s2v, um)
@@ -345,15 +355,13 @@ class ArmPlant:
         b1[2:] = 0.0
         s2q, s2v, s3q, s3v, s4q, s4v = self._stage_views
         hist, hv, ha, hstate, hq, hv_now, out = self._ab_views
-        rows = [tau] * (2 * n_sub + 1) if inputs is None else list(inputs)
         sides = self._sides
+        triples = self._triples(tau, inputs, n_sub)
         try:
-            for k in range(3):
-                basis, bq, bv, nxt = sides[k & 1]
-                u0, um, u1 = rows[2 * k], rows[2 * k + 1], rows[2 * k + 2]
+            for (u0, um, u1), (basis, bq, bv, nxt), hv_k, ha_k in zip(triples[:3], sides * 2, hv, ha):
                 a1 = basis[2] = aba(model, data, bq, bv, u0)
-                hv[k][...] = bv
-                ha[k][...] = a1
+                hv_k[...] = bv
+                ha_k[...] = a1
                 dot(c2, basis, out=s2)
                 basis[3] = aba(model, data, s2q, s2v, um)
                 dot(c3, basis, out=s3)
@@ -362,11 +370,11 @@ class ArmPlant:
                 basis[5] = aba(model, data, s4q, s4v, u1)
                 dot(cf, basis, out=nxt)
             hstate[...] = sides[1][0][0:2]  # after three sub-steps the state is in basis 1
-            for k in range(3, n_sub):
-                slot = k & 3
-                hv[slot][...] = hv_now
-                ha[slot][...] = aba(model, data, hq, hv_now, rows[2 * k])
-                dot(ab[slot], hist, out=out)
+            slots = islice(cycle(zip(hv, ha, ab)), 3, None)  # ring slots 3, 0, 1, 2, 3, ...
+            for (u0, _, _), (hv_k, ha_k, ab_k) in zip(triples[3:], slots):
+                hv_k[...] = hv_now
+                ha_k[...] = aba(model, data, hq, hv_now, u0)
+                dot(ab_k, hist, out=out)
                 hstate += out
         except (ValueError, RuntimeError) as err:
             raise PlantError(f"ABA failed at t={self._t:.6f} s: {err}") from err
