@@ -218,3 +218,18 @@ def test_ab4_non_finite_result_raises_and_keeps_the_state(paper: RobotModel) -> 
     np.testing.assert_array_equal(plant.q, [0.3, 0.5])
     plant.advance([0.0, 0.0], 1e-3)  # a later advance is clean (no NaN leaks from the workspace)
     assert np.all(np.isfinite(plant.q))
+
+
+def test_cached_input_buffers_give_the_generic_path_bit_for_bit(paper: RobotModel) -> None:
+    """The ScenarioDisturbance fast path (input buffers cached per (h, n_sub), evicted past 8
+    keys) against the same disturbance as a plain callable (sampled instant by instant)."""
+    d = ScenarioDisturbance.ismc(2)
+    fast = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], disturbance=d, t0=4.99)
+    slow = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], disturbance=lambda t: d(t), t0=4.99)
+    for k in range(40):  # 13 distinct durations (> 8 cache entries), across the step at 5 s
+        duration = 1e-3 * (1 + (k * 7) % 13) / 3
+        for plant in (fast, slow):
+            plant.advance([0.5, -0.2], duration)
+        np.testing.assert_array_equal(fast.q, slow.q)
+        np.testing.assert_array_equal(fast.dq, slow.dq)
+    assert fast.t > 5.0

@@ -188,7 +188,7 @@ class ArmPlant:
         hist = np.zeros((10, n))
         self._ab_views = (hist, [hist[2 + i] for i in range(4)], [hist[6 + i] for i in range(4)], hist[0:2], hist[0],
                           hist[1], np.zeros((2, n)))
-        self._input_key: tuple[float, int] | None = None
+        self._input_cache: dict[tuple[float, int], tuple[np.ndarray, np.ndarray, list]] = {}
         self._input_buf = np.empty((0, n))
         self._input_triples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
@@ -273,12 +273,16 @@ class ArmPlant:
         if self.disturbance is None:
             return None
         key = (h, n_sub)
-        if self._input_key != key:  # one entry: the simulator's ticks all have the same (h, n_sub)
-            self._half_steps = 0.5 * h * np.arange(2 * n_sub + 1)
-            self._input_buf = buf = np.empty((2 * n_sub + 1, self.n_joints))
-            self._input_triples = [(buf[2 * k], buf[2 * k + 1], buf[2 * k + 2]) for k in range(n_sub)]
-            self._input_key = key
-        times = self._t + self._half_steps
+        entry = self._input_cache.get(key)
+        if entry is None:  # a few keys in the simulator (t_target - t rounds to 2-3 values of h)
+            buf = np.empty((2 * n_sub + 1, self.n_joints))
+            entry = (0.5 * h * np.arange(2 * n_sub + 1), buf,
+                     [(buf[2 * k], buf[2 * k + 1], buf[2 * k + 2]) for k in range(n_sub)])
+            if len(self._input_cache) >= 8:  # the realtime emulator's durations vary: stay small
+                del self._input_cache[next(iter(self._input_cache))]
+            self._input_cache[key] = entry
+        half_steps, self._input_buf, self._input_triples = entry
+        times = self._t + half_steps
         if type(self.disturbance) is ScenarioDisturbance:  # known finite: no check, no temporaries
             return self.disturbance.inputs_into(tau, times, self._input_buf)
         sample = getattr(self.disturbance, "sample", None)
