@@ -134,3 +134,50 @@ def test_decoded_corner_cases_re_encode() -> None:
     ):
         frame = wire.decode(raw)
         assert wire.decode(wire.pack(wire.to_message(frame))) == frame
+
+
+@st.composite
+def any_messages(draw: st.DrawFn) -> can.Message:
+    """Also FD payloads of any size (padded on the wire) and classic raw DLCs 9..15."""
+    if draw(st.booleans()):
+        extended = draw(st.booleans())
+        return can.Message(arbitration_id=draw(st.integers(0, wire.CAN_EFF_MASK if extended
+                                                           else wire.CAN_SFF_MASK)),
+                           is_extended_id=extended, is_fd=True, bitrate_switch=draw(st.booleans()),
+                           error_state_indicator=draw(st.booleans()),
+                           data=draw(st.binary(max_size=64)))
+    if draw(st.booleans()):
+        return can.Message(arbitration_id=draw(st.integers(0, 0x7FF)), is_extended_id=False,
+                           dlc=draw(st.integers(9, 15)), data=draw(st.binary(min_size=8, max_size=8)))
+    return draw(messages())
+
+
+def _reference_datagram(msg: can.Message) -> bytes:
+    """The SocketCAN layout field by field (linux/can.h), independent of wire.pack_into."""
+    can_id = msg.arbitration_id | (wire.CAN_EFF_FLAG if msg.is_extended_id else 0)
+    if msg.is_remote_frame:
+        can_id |= wire.CAN_RTR_FLAG
+    data = bytes(msg.data)
+    if msg.is_fd:
+        length = next(n for n in wire.CANFD_LENGTHS if n >= len(data))
+        flags = wire.CANFD_FDF | (wire.CANFD_BRS if msg.bitrate_switch else 0) \
+            | (wire.CANFD_ESI if msg.error_state_indicator else 0)
+        return can_id.to_bytes(4, "little") + bytes([length, flags, 0, 0]) + data.ljust(64, b"\0")
+    if msg.is_remote_frame:
+        length, last, data = min(msg.dlc, 8), msg.dlc if msg.dlc > 8 else 0, b""
+    else:
+        length, last = len(data), msg.dlc if msg.dlc > 8 else 0
+    return can_id.to_bytes(4, "little") + bytes([length, 0, 0, last]) + data.ljust(8, b"\0")
+
+
+@given(any_messages(), st.integers(0, 255))
+def test_pack_into_a_reused_buffer_writes_the_whole_datagram(msg: can.Message, junk: int) -> None:
+    buf = bytearray([junk]) * 72  # what the previous frame left in HubBus's TX buffer
+    n = wire.pack_into(buf, msg)
+    assert bytes(buf[:n]) == _reference_datagram(msg) == wire.pack(msg)
+
+
+def test_pack_into_takes_data_that_is_only_bytes_like_on_conversion() -> None:
+    msg = can.Message(arbitration_id=0x12, is_extended_id=False, data=b"\x01\x02")
+    msg.data = [1, 2]  # type: ignore[assignment]
+    assert wire.pack(msg) == bytes.fromhex("12000000" "02000000" "0102000000000000")

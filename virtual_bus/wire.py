@@ -97,55 +97,78 @@ def compose_can_id(arbitration_id: int, *, extended: bool, remote: bool = False,
     return can_id
 
 
+#: A whole datagram in one pack: header + zero-padded payload (classic 16 B, FD 72 B).
+CLASSIC_FRAME = struct.Struct(f"=IBBBB{CAN_MAX_DLEN}s")
+FD_FRAME = struct.Struct(f"=IBBBB{CANFD_MAX_DLEN}s")
+#: FD payload length for each byte count 0..64 (the kernel pads to the next valid length).
+_FD_PADDED = tuple(next(length for length in CANFD_LENGTHS if length >= n)
+                   for n in range(CANFD_MAX_DLEN + 1))
+
+
 def pack_into(buf: bytearray | memoryview, msg: can.Message) -> int:
     """Write msg into buf (>= 72 bytes) in SocketCAN layout; return the datagram size (16 or 72).
 
-    Used on the per-frame send path with one preallocated buffer: no allocation but the
-    can_id arithmetic. Bytes past the payload are zeroed so nothing stale leaks onto the wire.
+    Used on the per-frame send path with one preallocated buffer: one struct pack (header and
+    zero-padded payload, so nothing stale leaks onto the wire) and no allocation.
     """
-    if msg.is_error_frame and msg.is_remote_frame:
-        raise WireEncodeError("flags: a frame cannot be both a remote and an error frame")
-    can_id = compose_can_id(msg.arbitration_id, extended=msg.is_extended_id,
-                            remote=msg.is_remote_frame, error=msg.is_error_frame)
+    remote = msg.is_remote_frame
+    error = msg.is_error_frame
+    extended = msg.is_extended_id
+    arbitration_id = msg.arbitration_id
+    if error:
+        if remote:
+            raise WireEncodeError("flags: a frame cannot be both a remote and an error frame")
+        can_id = arbitration_id | CAN_ERR_FLAG
+        limit = CAN_EFF_MASK  # error frames carry class bits (linux/can/error.h) in the id
+    else:
+        can_id = arbitration_id | CAN_RTR_FLAG if remote else arbitration_id
+        limit = CAN_EFF_MASK if extended else CAN_SFF_MASK
+    if not 0 <= arbitration_id <= limit:
+        compose_can_id(arbitration_id, extended=extended, remote=remote, error=error)  # raises
+    if extended:
+        can_id |= CAN_EFF_FLAG
     data = msg.data
     n = len(data)
     if msg.is_fd:
-        if msg.is_remote_frame:
+        if remote:
             raise WireEncodeError("is_remote_frame: CAN FD has no remote frames")
-        length = fd_padded_length(n)
+        if n > CANFD_MAX_DLEN:
+            fd_padded_length(n)  # raises, naming the size
         flags = CANFD_FDF
         if msg.bitrate_switch:
             flags |= CANFD_BRS
         if msg.error_state_indicator:
             flags |= CANFD_ESI
-        HEADER.pack_into(buf, 0, can_id, length, flags, 0, 0)
-        buf[8:8 + n] = data
-        if n < CANFD_MAX_DLEN:
-            buf[8 + n:CANFD_MTU] = bytes(CANFD_MAX_DLEN - n)
+        _pack_payload(FD_FRAME, buf, can_id, _FD_PADDED[n], flags, 0, data)
         return CANFD_MTU
     if n > CAN_MAX_DLEN:
         raise WireEncodeError(f"data: {n} bytes on a classic CAN frame (max 8; set is_fd for FD)")
     len8_dlc = 0
-    if msg.is_remote_frame:
-        length = msg.dlc
+    dlc = msg.dlc
+    if remote:
+        length = dlc
         if CAN_MAX_DLEN < length <= CAN_MAX_RAW_DLC:
-            length, len8_dlc = CAN_MAX_DLEN, msg.dlc
+            length, len8_dlc = CAN_MAX_DLEN, dlc
         elif not 0 <= length <= CAN_MAX_DLEN:
             raise WireEncodeError(f"dlc: remote frame requests {length} bytes (0..15)")
-        n = 0
+        data = b""
     else:
         length = n
-        if msg.dlc > CAN_MAX_DLEN:
-            if n != CAN_MAX_DLEN or msg.dlc > CAN_MAX_RAW_DLC:
+        if dlc > CAN_MAX_DLEN:
+            if n != CAN_MAX_DLEN or dlc > CAN_MAX_RAW_DLC:
                 raise WireEncodeError(
-                    f"dlc: {msg.dlc} with {n} data bytes (DLC 9..15 needs exactly 8 bytes)")
-            len8_dlc = msg.dlc
-    HEADER.pack_into(buf, 0, can_id, length, 0, 0, len8_dlc)
-    if n:
-        buf[8:8 + n] = data
-    if n < CAN_MAX_DLEN:
-        buf[8 + n:CAN_MTU] = bytes(CAN_MAX_DLEN - n)
+                    f"dlc: {dlc} with {n} data bytes (DLC 9..15 needs exactly 8 bytes)")
+            len8_dlc = dlc
+    _pack_payload(CLASSIC_FRAME, buf, can_id, length, 0, len8_dlc, data)
     return CAN_MTU
+
+
+def _pack_payload(st: struct.Struct, buf: bytearray | memoryview, can_id: int, length: int,
+                  flags: int, last: int, data: object) -> None:
+    try:
+        st.pack_into(buf, 0, can_id, length, flags, 0, last, data)
+    except struct.error:  # data given as something bytes-like only on conversion (ints, list)
+        st.pack_into(buf, 0, can_id, length, flags, 0, last, bytes(data))  # type: ignore[call-overload]
 
 
 def pack(msg: can.Message) -> bytes:
