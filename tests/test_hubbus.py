@@ -272,3 +272,54 @@ def test_handshake_timeout_is_an_init_error(tmp_path: Path) -> None:
         assert time.monotonic() - started < 5.0
     finally:
         mute.close()
+
+
+_SLOTS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
+          "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+
+
+def test_received_messages_are_complete_in_every_slot(tmp_path: Path) -> None:
+    """HubBus builds received can.Messages slot by slot: each equals the constructor-made one
+    (types too), for every kind of frame, on the receiver and on the sender's echo."""
+    from virtual_bus.faults import FaultConfig
+
+    sent = [
+        can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01\x02\x03"),
+        can.Message(arbitration_id=0x80, is_extended_id=False, data=b""),
+        can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=bytes(range(8))),
+        can.Message(arbitration_id=0x701, is_extended_id=False, is_remote_frame=True, dlc=1),
+        can.Message(arbitration_id=0x10, is_extended_id=False, dlc=13, data=bytes(8)),
+        can.Message(arbitration_id=0x3, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                    data=bytes(range(12))),
+        can.Message(arbitration_id=0x1F, is_extended_id=True, is_fd=True,
+                    error_state_indicator=True, data=bytes(range(9))),  # padded to 12
+    ]
+    path = str(tmp_path / "k.sock")
+    with Hub(path, timing="virtual", fd=True), \
+            HubBus(path, fd=True, receive_own_messages=True) as tx, HubBus(path, fd=True) as rx:
+        for msg in sent:
+            tx.send(msg)
+        for msg in sent:
+            got, echo = rx.recv(5.0), tx.recv(5.0)
+            assert got is not None and echo is not None
+            data = b"" if msg.is_remote_frame else bytes(msg.data).ljust(
+                next(n for n in (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+                     if n >= len(msg.data)) if msg.is_fd else len(msg.data), b"\0")
+            for m, is_rx in ((got, True), (echo, False)):
+                want = can.Message(
+                    timestamp=got.timestamp, arbitration_id=msg.arbitration_id,
+                    is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                    is_error_frame=False, channel=path, dlc=len(data) if msg.is_fd else msg.dlc,
+                    data=data, is_fd=msg.is_fd, is_rx=is_rx, bitrate_switch=msg.bitrate_switch,
+                    error_state_indicator=msg.error_state_indicator)
+                for slot in _SLOTS:
+                    assert getattr(m, slot) == getattr(want, slot), (slot, m, want)
+                    assert type(getattr(m, slot)) is type(getattr(want, slot)), (slot, m)
+            assert echo.timestamp == got.timestamp
+    path = str(tmp_path / "o.sock")
+    with Hub(path, faults=FaultConfig(bus_off_at_s=0.02)), HubBus(path) as rx:
+        err = rx.recv(5.0)  # the bus-off error frame, as SocketCAN delivers it
+        assert err is not None and err.is_error_frame and err.arbitration_id & 0x40
+        assert not err.is_extended_id and not err.is_fd and not err.is_remote_frame
+        assert type(err.data) is bytearray and len(err.data) == err.dlc == 8
+        assert err.channel == path and err.is_rx and rx.state == can.BusState.ERROR

@@ -30,12 +30,23 @@ from virtual_bus.errors import (HubConnectionLost, HubInitError, HubNotFoundErro
 log = logging.getLogger(__name__)
 
 _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+_RECV_FLAGS = socket.MSG_DONTWAIT
 _HDR = wire.HEADER.unpack_from
 _TRL = wire.RX_TRAILER.unpack_from
 _TRL_SIZE = wire.RX_TRAILER.size
 _EFF, _RTR, _ERR = wire.CAN_EFF_FLAG, wire.CAN_RTR_FLAG, wire.CAN_ERR_FLAG
 _EFF_MASK, _SFF_MASK = wire.CAN_EFF_MASK, wire.CAN_SFF_MASK
 _CAN_ERR_BUSOFF = 0x40
+_RX_CAN_SIZE, _RX_CANFD_SIZE = wire.RX_CAN_SIZE, wire.RX_CANFD_SIZE
+_BRS, _ESI, _ECHO = wire.CANFD_BRS, wire.CANFD_ESI, wire.RX_FLAG_ECHO
+_Message = can.Message
+_new_message = object.__new__
+#: A received frame becomes a can.Message without the keyword-argument constructor (~0.4 µs of
+#: ~0.7 µs): every slot set directly. Only where can.Message's slots are the ones set below.
+_FAST_MESSAGE = set(getattr(can.Message, "__slots__", ())) == {
+    "__weakref__", "arbitration_id", "bitrate_switch", "channel", "data", "dlc",
+    "error_state_indicator", "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame",
+    "is_rx", "timestamp"}
 NO_HUB_HINT = "start one with `hil bus` or use `hil demo`"
 
 
@@ -62,6 +73,7 @@ class HubBus(can.BusABC):
         self._rx_view = memoryview(self._rx)
         self._tx = bytearray(wire.CANFD_MTU)
         self._tx_view = memoryview(self._tx)
+        self._tx_frames = {wire.CAN_MTU: self._tx_view[:wire.CAN_MTU], wire.CANFD_MTU: self._tx_view}
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             welcome = self._connect(sock, path, connect_timeout, name)
@@ -69,6 +81,7 @@ class HubBus(can.BusABC):
             sock.close()
             raise
         self._sock = sock
+        self._rlist = [sock.fileno()]  # what recv() waits on (an int: no fileno() per wait)
         self.client_id = int(welcome.get("client_id", 0))
         self.hub_info = welcome
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
@@ -135,8 +148,14 @@ class HubBus(can.BusABC):
         if msg.is_error_frame:
             raise can.CanOperationError(f"{self.channel}: error frames are made by the bus, "
                                         "not sent (use the hub's fault injection)")
-        n = wire.pack_into(self._tx, msg)
-        frame = self._tx_view[:n]
+        frame = self._tx_frames[wire.pack_into(self._tx, msg)]
+        try:
+            self._sock.send(frame, _SEND_FLAGS)
+            return
+        except BlockingIOError:
+            pass
+        except OSError as err:
+            raise self._lost(err) from err
         deadline = None
         while True:
             try:
@@ -163,7 +182,7 @@ class HubBus(can.BusABC):
         deadline = None
         while True:
             try:
-                n = sock.recv_into(buf, 256, socket.MSG_DONTWAIT)
+                n = sock.recv_into(buf, 256, _RECV_FLAGS)
             except BlockingIOError:
                 if timeout is not None:
                     if deadline is None:
@@ -174,13 +193,13 @@ class HubBus(can.BusABC):
                 else:
                     left = None
                 try:
-                    select.select([sock], [], [], left)
+                    select.select(self._rlist, (), (), left)
                 except (OSError, ValueError) as err:
                     raise self._lost(err) from err
                 continue
             except OSError as err:
                 raise self._lost(err) from err
-            if n == wire.RX_CAN_SIZE or n == wire.RX_CANFD_SIZE:
+            if n == _RX_CAN_SIZE or n == _RX_CANFD_SIZE:
                 msg = self._message(buf, n)
                 if msg.is_error_frame or self._filters is None or self._matches_filters(msg):
                     return msg, True
@@ -198,27 +217,43 @@ class HubBus(can.BusABC):
         if gap:
             self.hub_drops += gap
         self._seq = seq
-        ext = bool(can_id & _EFF)
-        err = bool(can_id & _ERR)
-        if n == wire.RX_CANFD_SIZE:
-            return can.Message(
-                timestamp=ts, arbitration_id=can_id & _EFF_MASK if ext else can_id & _SFF_MASK,
-                is_extended_id=ext, is_error_frame=err, channel=self.channel, dlc=length,
-                data=buf[8:8 + length], is_fd=True, is_rx=not rx_flags & wire.RX_FLAG_ECHO,
-                bitrate_switch=bool(flags & wire.CANFD_BRS),
-                error_state_indicator=bool(flags & wire.CANFD_ESI))
-        remote = bool(can_id & _RTR)
-        dlc = last if length == 8 and 8 < last <= 15 else length
-        if err:
-            if can_id & _CAN_ERR_BUSOFF:
-                self._state = BusState.ERROR
-            arb = can_id & _EFF_MASK
+        ext = can_id & _EFF != 0
+        err = can_id & _ERR != 0
+        if n == _RX_CANFD_SIZE:
+            fd, remote, dlc = True, False, length
+            brs, esi = flags & _BRS != 0, flags & _ESI != 0
+            arb = can_id & _EFF_MASK if ext else can_id & _SFF_MASK
+            data = buf[8:8 + length]
         else:
-            arb = can_id & (_EFF_MASK if ext else _SFF_MASK)
-        return can.Message(
-            timestamp=ts, arbitration_id=arb, is_extended_id=ext, is_remote_frame=remote,
-            is_error_frame=err, channel=self.channel, dlc=dlc,
-            data=None if remote else buf[8:8 + length], is_rx=not rx_flags & wire.RX_FLAG_ECHO)
+            fd = brs = esi = False
+            remote = can_id & _RTR != 0
+            dlc = last if length == 8 and 8 < last <= 15 else length
+            if err:
+                if can_id & _CAN_ERR_BUSOFF:
+                    self._state = BusState.ERROR
+                arb = can_id & _EFF_MASK
+            else:
+                arb = can_id & (_EFF_MASK if ext else _SFF_MASK)
+            data = bytearray() if remote else buf[8:8 + length]
+        if not _FAST_MESSAGE:  # pragma: no cover - another python-can's Message
+            return _Message(timestamp=ts, arbitration_id=arb, is_extended_id=ext,
+                            is_remote_frame=remote, is_error_frame=err, channel=self.channel,
+                            dlc=dlc, data=data, is_fd=fd, is_rx=not rx_flags & _ECHO,
+                            bitrate_switch=brs, error_state_indicator=esi)
+        msg = _new_message(_Message)
+        msg.timestamp = ts
+        msg.arbitration_id = arb
+        msg.is_extended_id = ext
+        msg.is_remote_frame = remote
+        msg.is_error_frame = err
+        msg.channel = self.channel
+        msg.dlc = dlc
+        msg.data = data
+        msg.is_fd = fd
+        msg.is_rx = not rx_flags & _ECHO
+        msg.bitrate_switch = brs
+        msg.error_state_indicator = esi
+        return msg
 
     def _control(self, data: memoryview) -> None:
         try:
