@@ -388,3 +388,60 @@ def test_delay_spike_holds_the_wire(sock: str, buses: list[HubBus]) -> None:
         spikes = hub.stats()["faults"]["delay_spikes"]
     assert len(got) == 200 and spikes > 0
     assert got[-1].timestamp == pytest.approx(200 * 111e-6 + spikes * 0.002)
+
+
+def test_frame_kinds_are_judged_alike_from_the_cache(sock: str, buses: list[HubBus]) -> None:
+    """The hub decodes each kind of header once: a repeated malformed header, an FD frame on a
+    classic hub and a refused error frame still count every time; frames of one kind with
+    different payloads keep their payloads; a full cache starts over without a miscount."""
+    import virtual_bus.hub as hub_mod
+
+    with Hub(sock, timing="virtual") as hub:
+        mon = open_bus(buses, sock)
+        raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        raw.connect(sock)
+        bad = bytes.fromhex("23010000" "09000000") + bytes(8)  # len 9 on classic
+        fd = wire.pack(can.Message(arbitration_id=0x5, is_extended_id=False, is_fd=True, data=b"x"))
+        err = wire.pack_raw(wire.CAN_ERR_FLAG | 0x40, bytes(8))
+        for _ in range(3):
+            for frame in (bad, fd, err):
+                raw.send(frame)
+            raw.send(wire.pack(std(0x5)))
+        got = recv_n(mon, 3)
+        assert [bytes(m.data) for m in got] == [bytes(8)] * 3
+        n_kinds = hub_mod._KIND_CACHE_MAX + 10  # more kinds than the cache holds
+        for k in range(n_kinds):
+            raw.send(wire.pack(can.Message(arbitration_id=k & 0x7FF, is_extended_id=k > 0x7FF,
+                                           data=bytes([k & 0xFF, k >> 8]))))
+            if k % 32 == 31:
+                got += recv_n(mon, 32)  # the client's TX FIFO is 64 deep: let it drain
+        raw.send(bad)
+        raw.send(wire.pack(std(0x6, 1)))
+        got += recv_n(mon, n_kinds - len(got) + 3 + 1)
+        raw.close()
+        assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got[3:-1]] == [
+            (k & 0x7FF, k > 0x7FF, bytes([k & 0xFF, k >> 8])) for k in range(n_kinds)]
+        assert got[-1].arbitration_id == 0x6 and bytes(got[-1].data) == b"\0"
+        assert hub.stats()["malformed"] == 10
+        assert len(hub._kinds) <= hub_mod._KIND_CACHE_MAX
+
+
+def test_receiver_gone_while_the_hub_spins_to_the_end_of_frame(sock: str, buses: list[HubBus]) -> None:
+    """A frame completed in the hub's final spin (no socket looked at meanwhile) to a receiver
+    that closed during it: the receiver is dropped and the hub carries on."""
+    with Hub(sock, bitrate=5_000, spin_s=0.1) as hub:  # a 22 ms frame, spun through entirely
+        tx, mon = open_bus(buses, sock), open_bus(buses, sock)
+        gone = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        gone.connect(sock)
+        gone.send(wire.encode_control({"op": "hello", "role": "bus", "name": "gone"}))
+        assert wire.decode_control(gone.recv(4096))["op"] == "welcome"
+        tx.send(std(0x10))
+        deadline = time.monotonic() + 5.0
+        while hub._inflight is None and time.monotonic() < deadline:
+            pass  # the hub thread has read the frame and started it: it spins now
+        assert hub._inflight is not None
+        gone.close()
+        tx.send(std(0x11))
+        assert [m.arbitration_id for m in recv_n(mon, 2)] == [0x10, 0x11]
+        names = {c["name"]: c for c in hub.stats()["clients"]}
+        assert not names["gone"]["connected"]

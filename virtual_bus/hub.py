@@ -61,16 +61,21 @@ SO_TIMESTAMPNS = 35
 _ANC_SIZE = socket.CMSG_SPACE(16)
 _TIMESPEC = struct.Struct("@ll")
 _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+_select = select.select
+_TRAILER_INTO = wire.RX_TRAILER.pack_into
+_U64 = struct.Struct("<Q").unpack_from
+_KIND_CACHE_MAX = 4096  # distinct frame headers remembered (ids x lengths x flags)
 _MAX_BATCH = 1024  # frames handled per loop turn before looking at sockets again
 DEFAULT_SPIN_S = 50e-6
 
 
 class _Client:
-    __slots__ = ("cid", "sock", "name", "pid", "role", "ready", "recv_own", "fd", "filters",
-                 "fifo", "tx", "rx", "rx_drops", "malformed", "discarded", "seq", "connected")
+    __slots__ = ("cid", "sock", "fileno", "name", "pid", "role", "ready", "recv_own", "fd",
+                 "filters", "fifo", "tx", "rx", "rx_drops", "malformed", "discarded", "seq",
+                 "connected")
 
     def __init__(self, cid: int, sock: socket.socket) -> None:
-        self.cid, self.sock = cid, sock
+        self.cid, self.sock, self.fileno = cid, sock, sock.fileno()
         self.name, self.pid, self.role = f"client-{cid}", 0, "bus"
         self.ready = self.recv_own = self.fd = False
         self.filters: list[tuple[int, int, bool | None]] | None = None
@@ -153,6 +158,8 @@ class Hub:
         self._listener: socket.socket | None = None
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
+        self._wake_fd = self._wake_r.fileno()
+        self._listener_fd = -1
         self._wake_w.setblocking(False)
         self._stop = False
         self._thread: threading.Thread | None = None
@@ -164,8 +171,11 @@ class Hub:
         self._rlist: list[Any] = []
         self._rlist_dirty = True
         self._dur_cache: dict[tuple[bool, bool, int, bool], tuple[int, float]] = {}
+        self._kinds: dict[int, tuple[int, int, float, int, bool] | bool] = {}
         self._out = bytearray(wire.RX_CANFD_SIZE)
         self._out_view = memoryview(self._out)
+        self._out_classic = self._out_view[:wire.RX_CAN_SIZE]
+        self._out_fd = self._out_view[:wire.RX_CANFD_SIZE]
         # the wire
         self._t0 = 0.0  # bus clock at open()
         self._epoch_ns = 0  # realtime: wall time (ns) at bus time 0
@@ -215,6 +225,8 @@ class Hub:
         sock.listen(64)
         sock.setblocking(False)
         self._listener = sock
+        self._listener_fd = sock.fileno()
+        self._rlist_dirty = True
         if self._realtime:
             self._epoch_ns = time.time_ns()
             self._epoch = self._epoch_ns * 1e-9
@@ -287,24 +299,30 @@ class Hub:
 
     def _loop(self) -> None:
         while not self._stop:
-            if self._rlist_dirty:
-                self._rlist = [self._listener, self._wake_r] + [
-                    c.sock for c in self._clients if len(c.fifo) < self.tx_fifo_len]
-                self._rlist_dirty = False
-            readable, _, _ = select.select(self._rlist, [], [], self._timeout())
-            for sock in readable:
-                if sock is self._listener:
+            self._turn()
+
+    def _turn(self) -> None:
+        """One pass: wait (sleep, then spin to the next end of frame), read, advance the wire."""
+        timeout = self._wait()  # may deliver a frame, and so drop a client that went away
+        if self._rlist_dirty:
+            self._rlist = [self._listener_fd, self._wake_fd] + [
+                c.fileno for c in self._clients if len(c.fifo) < self.tx_fifo_len]
+            self._rlist_dirty = False
+        readable = _select(self._rlist, (), (), timeout)[0]
+        if readable:
+            by_fd = self._by_fd
+            for fd in readable:
+                client = by_fd.get(fd)
+                if client is not None:
+                    self._read(client)
+                elif fd == self._listener_fd:
                     self._accept()
-                elif sock is self._wake_r:
+                elif fd == self._wake_fd:
                     try:
                         self._wake_r.recv(4096)
                     except BlockingIOError:
                         pass
-                else:
-                    client = self._by_fd.get(sock.fileno())
-                    if client is not None:
-                        self._read(client)
-            self._advance()
+        self._advance()
 
     def _now(self) -> float:
         return self._wall() if self._realtime else self._free_at
@@ -312,19 +330,35 @@ class Hub:
     def _wall(self) -> float:
         return (time.time_ns() - self._epoch_ns) * 1e-9
 
-    def _timeout(self) -> float | None:
+    def _wait(self) -> float | None:
+        """How long to sleep in select; in realtime the last ``spin_s`` before the next end of
+        frame (or fault event) is spun on the clock alone and a frame due then is completed and
+        delivered right here, before any socket is looked at: frames that arrived meanwhile wait
+        in their sockets with their kernel timestamps and are read before the next arbitration,
+        so the order and timestamps are those of a hub that polled all along."""
         if not self._realtime:
             return 0.0 if self._inflight is not None or self._has_pending() else None
-        if self._inflight is not None:
-            t = self._inflight[2]
+        inflight = self._inflight
+        if inflight is not None:
+            t = inflight[2]
         elif self._has_pending():
             return 0.0
-        else:
-            t = min(self._babble_due, self._busoff_at) if not self.bus_off else math.inf
-        if t == math.inf:
+        elif self.bus_off:
             return None
-        remaining = t - self._wall()
-        return 0.0 if remaining <= self.spin_s else remaining - self.spin_s
+        else:
+            t = min(self._babble_due, self._busoff_at)
+            if t == math.inf:
+                return None
+        wall = self._wall
+        remaining = t - wall()
+        if remaining > self.spin_s:
+            return remaining - self.spin_s
+        while remaining > 0:
+            remaining = t - wall()
+        if inflight is not None:
+            self._inflight = None
+            self._complete(*inflight)
+        return 0.0
 
     def _has_pending(self) -> bool:
         for c in self._senders:
@@ -348,7 +382,7 @@ class Hub:
         self._clients.append(client)
         self._senders.append(client)
         self._all.append(client)
-        self._by_fd[sock.fileno()] = client
+        self._by_fd[client.fileno] = client
         self._rlist_dirty = True
 
     def _remove(self, c: _Client, *, drain: bool = False) -> None:
@@ -358,7 +392,7 @@ class Hub:
         c.connected = False
         if not drain:
             self._discard(c)
-        self._by_fd.pop(c.sock.fileno(), None)
+        self._by_fd.pop(c.fileno, None)
         self._clients.remove(c)
         c.sock.close()
         if not c.fifo:
@@ -399,6 +433,28 @@ class Hub:
             self._rlist_dirty = True  # stop reading it until its FIFO drains
 
     def _queue_frame(self, c: _Client, data: bytes, arrival: float) -> None:
+        # everything the wire model needs follows from the 8-byte header and the size: decoded
+        # (strictly) once per kind of frame, then looked up
+        kind = _U64(data)[0] << 1 | (len(data) == wire.CANFD_MTU)
+        info = self._kinds.get(kind)
+        if info is None:
+            info = self._classify(data)
+            if len(self._kinds) >= _KIND_CACHE_MAX:
+                self._kinds.clear()
+            self._kinds[kind] = info
+        if info is False:
+            c.malformed += 1
+            self.malformed += 1
+            return
+        if self.bus_off:
+            self.drops["busoff"] += 1
+            return
+        key, bits, dur, arb_id, extended = info
+        c.fifo.append(_Pending(data, key, arrival, bits, dur, c, arb_id, extended))
+
+    def _classify(self, data: bytes) -> tuple[int, int, float, int, bool] | bool:
+        """(arbitration key, bits, duration, id, extended) of a client's frame; False if the hub
+        refuses it (malformed, an error frame, FD on a classic hub)."""
         try:
             f = wire.decode(data)
             if f.is_error_frame:
@@ -406,17 +462,11 @@ class Hub:
             if f.is_fd and not self.fd:
                 raise WireDecodeError("size: a canfd_frame on a classic (non-FD) hub")
         except WireDecodeError:
-            c.malformed += 1
-            self.malformed += 1
-            return
-        if self.bus_off:
-            self.drops["busoff"] += 1
-            return
+            return False
         length = f.dlc if f.is_fd else (0 if f.is_remote_frame else min(f.dlc, 8))
         bits, dur = self._frame_time(f.is_fd, f.is_extended_id, length, f.bitrate_switch)
         key = arbitration_key(f.arbitration_id, f.is_extended_id, f.is_remote_frame)
-        c.fifo.append(_Pending(data, key, arrival, bits, dur, c, f.arbitration_id,
-                               f.is_extended_id))
+        return key, bits, dur, f.arbitration_id, f.is_extended_id
 
     def _frame_time(self, fd: bool, ext: bool, length: int, brs: bool) -> tuple[int, float]:
         k = (fd, ext, length, brs)
@@ -563,11 +613,16 @@ class Hub:
         """Hand one frame to every client that takes it (never blocks; a full client drops).
 
         Error frames pass every filter (as SocketCAN's error mask is separate from its filters).
+        One preallocated datagram: the frame is copied in once, each receiver costs a trailer
+        pack and one send.
         """
         n = len(raw)
-        out, view = self._out, self._out_view
+        out = self._out
         out[:n] = raw
         is_fd = n == wire.CANFD_MTU
+        datagram = self._out_fd if is_fd else self._out_classic
+        pack_trailer = _TRAILER_INTO
+        stamp = ts + self._epoch
         dead = None
         for c in self._clients:
             if c is src:
@@ -580,10 +635,10 @@ class Hub:
                 if not error and c.filters is not None and not c.accepts(arb_id, extended):
                     continue
                 flags = 0
-            c.seq = (c.seq + 1) & 0xFFFFFFFF
-            wire.RX_TRAILER.pack_into(out, n, ts + self._epoch, flags, c.seq)
+            seq = c.seq = (c.seq + 1) & 0xFFFFFFFF
+            pack_trailer(out, n, stamp, flags, seq)
             try:
-                c.sock.send(view[:n + wire.RX_TRAILER.size], _SEND_FLAGS)
+                c.sock.send(datagram, _SEND_FLAGS)
             except BlockingIOError:
                 c.rx_drops += 1
                 self.drops["rx_overflow"] += 1
