@@ -133,3 +133,7 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(str(path), "<syntax>", str(err)) from None
     except UnicodeDecodeError as err:
         raise ConfigError(str(path), "<file>", f"is not UTF-8 text: {err}") from None
+    except IsADirectoryError:
+        raise ConfigError(str(path), "<file>", "is a directory, not a TOML file") from None
+    except OSError as err:
+        raise ConfigError(str(path), "<file>", f"cannot be read ({err.strerror or err})") from None

@@ -71,6 +71,15 @@ def test_syntax_error_names_file(tmp_path: Path) -> None:
         load_config(path)
 
 
+def test_a_directory_where_a_file_belongs_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"is a directory"):
+        load_config(tmp_path)
+    # a bare name that happens to be a directory here (".") is taken as a path, not a shipped name
+    path = write(tmp_path, BASE.replace('scenario = "scenarios/arm3dof.toml"', 'scenario = "."', 1))
+    with pytest.raises(ConfigError, match=r"robot\.scenario: .*is a directory"):
+        load_config(path)
+
+
 def test_scenario_errors_name_field(tmp_path: Path) -> None:
     text = (CONFIGS / "scenarios" / "arm3dof.toml").read_text().replace("amplitude = [1.0, 0.4, 0.4]", "amplitude = [1.0, 0.4]")
     text = text.replace('"../urdf/', f'"{CONFIGS}/urdf/')
