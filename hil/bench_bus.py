@@ -80,21 +80,24 @@ def sustains(loop: dict[str, Any], n_joints: int = 3) -> bool:
     """Misses and missing feedback frames both at most MAX_MISS_RATE of the cycles, normal end.
 
     What the machine itself took away in the same run is not charged to the bus: the slots
-    cyclictest (beside the loop, same CPU and period, one priority above) lost to host stalls
-    are subtracted from the misses, and one missing frame per joint per such slot.
+    cyclictest (beside the loop at its period, one priority above) lost on the loop's CPU are
+    subtracted from the misses, and one missing frame per joint for each slot lost on any CPU
+    (a stalled hub or plant answers late).
     """
     if loop["exit_code"] != 0 or loop["cycles"] <= 0:
         return False
     allowed = MAX_MISS_RATE * loop["cycles"]
-    lost = machine_lost_slots(loop)
     missed = loop.get("missed", loop["miss_rate"] * loop["cycles"])
-    return missed - lost <= allowed and loop["missing_frames"] - lost * n_joints <= allowed
+    return (missed - machine_lost_slots(loop) <= allowed
+            and loop["missing_frames"] - n_joints * machine_lost_slots(loop, any_cpu=True) <= allowed)
 
 
-def machine_lost_slots(loop: dict[str, Any]) -> int:
-    """Slots the floor (cyclictest in the same run) lost; 0 without it."""
+def machine_lost_slots(loop: dict[str, Any], *, any_cpu: bool = False) -> int:
+    """Slots the floor (cyclictest in the same run) lost on the loop's CPU (or on any); 0 without it."""
     floor = loop.get("cyclictest") or {}
-    return int(floor.get("lost_slots", 0)) if "error" not in floor else 0
+    if "error" in floor:
+        return 0
+    return int(floor.get("lost_slots_any_cpu", floor.get("lost_slots", 0)) if any_cpu else floor.get("lost_slots", 0))
 
 
 SCHEDULES = ("sequential", "overlapped")
@@ -107,8 +110,9 @@ def trial(config: str, root: Path, rate: float, *, duration_s: float, priority: 
     variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate, controller=BENCH_CONTROLLER,
                              io_schedule=schedule)
     loop = one_run(variant, root / f"{tag}-{rate:.0f}", duration_s=duration_s, rate_hz=rate, priority=priority,
-                   cpu=cpu, with_cyclictest=Cyclictest.available())
+                   cpu=cpu, with_cyclictest=Cyclictest.available(), every_cpu=True)
     loop["machine_lost_slots"] = machine_lost_slots(loop)
+    loop["machine_lost_slots_any_cpu"] = machine_lost_slots(loop, any_cpu=True)
     loop["sustained"] = sustains(loop, len(load_config(variant).joints))
     return loop
 
@@ -127,7 +131,8 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
         trials.append(t)
         log(f"    {tag}: {rate:7.0f} Hz ({rate / limit:5.1%} of the limit): "
             f"{'sustained' if t['sustained'] else 'NOT sustained'} (missed {t['missed']}/{t['cycles']}, "
-            f"missing frames {t['missing_frames']}, machine lost {t['machine_lost_slots']} slots, "
+            f"missing frames {t['missing_frames']}, machine lost {t['machine_lost_slots']} slots "
+            f"({t['machine_lost_slots_any_cpu']} on any CPU), "
             f"late p99 {t['late_us']['p99']} µs, stop {t['stop_reason']})")
         return t["sustained"]
 

@@ -158,6 +158,9 @@ class Cyclictest:
     duration_s: float
     priority: int = 0
     cpu: int | None = None
+    #: also one thread on every other CPU (-S): what the machine took from the emulated
+    #: hardware's CPUs too; the distribution reported is still `cpu`'s thread
+    every_cpu: bool = False
     _proc: subprocess.Popen | None = None
     _dir: str = ""
 
@@ -174,7 +177,9 @@ class Cyclictest:
                 f"--json={self._dir}/ct.json"]
         if self.priority > 0:
             args.append(f"-p{self.priority}")
-        if self.cpu is not None:
+        if self.every_cpu:
+            args.append("-S")
+        elif self.cpu is not None:
             args.append(f"-a{self.cpu}")
         self._proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         return True
@@ -190,16 +195,25 @@ class Cyclictest:
             _, err = self._proc.communicate()
         try:
             data = json.loads(Path(self._dir, "ct.json").read_text())
-            thread = data["thread"]["0"]
-        except (OSError, ValueError, KeyError):
+            threads = list(data["thread"].values())
+            thread = next((t for t in threads if t.get("cpu") == self.cpu), threads[0]) if self.every_cpu \
+                else data["thread"]["0"]
+        except (OSError, ValueError, KeyError, IndexError):
             return {"error": (err or "").strip()[-300:] or f"cyclictest exited with {self._proc.returncode}"}
         finally:
             shutil.rmtree(self._dir, ignore_errors=True)
+        stats = self._thread_stats(thread)
+        if self.every_cpu:
+            per_cpu = {int(t.get("cpu", i)): self._thread_stats(t)["lost_slots"] for i, t in enumerate(threads)}
+            stats.update(lost_slots_per_cpu=per_cpu, lost_slots_any_cpu=sum(per_cpu.values()))
+        return stats
+
+    def _thread_stats(self, thread: Mapping[str, Any]) -> dict[str, Any]:
         hist = {int(k): int(v) for k, v in thread["histogram"].items()}
-        stats = histogram_percentiles(hist, max_us=float(thread["max"]))
+        stats: dict[str, Any] = dict(histogram_percentiles(hist, max_us=float(thread["max"])))
         cycles = int(thread["cycles"])
         stats.update(cycles=cycles, interval_us=self.interval_us, priority=self.priority,
-                     cpu=self.cpu, misses=sum(v for k, v in hist.items() if k > self.interval_us),
+                     cpu=thread.get("cpu", self.cpu), misses=sum(v for k, v in hist.items() if k > self.interval_us),
                      lost_slots=lost_slots(hist, self.interval_us, overflows=cycles - sum(hist.values()),
                                            histogram_us=HISTOGRAM_US))
         return stats

@@ -32,12 +32,13 @@ def default_cpu() -> int:
 
 
 def one_run(config: str, out: Path, *, duration_s: float, rate_hz: float, priority: int, cpu: int | None,
-            with_cyclictest: bool = True) -> dict[str, Any]:
-    """One HIL run with cyclictest beside it (from cycle START_AFTER_CYCLES to the end)."""
+            with_cyclictest: bool = True, every_cpu: bool = False) -> dict[str, Any]:
+    """One HIL run with cyclictest beside it (from cycle START_AFTER_CYCLES to the end);
+    every_cpu: a cyclictest thread on each CPU (the hub's and plant's too)."""
     interval_us = max(1, int(round(1e6 / rate_hz)))
     ct_priority = min(99, priority + 1) if priority > 0 else 0
     ct_seconds = max(0.5, duration_s - START_AFTER_CYCLES / rate_hz - 0.3)
-    ct = Cyclictest(interval_us=interval_us, duration_s=ct_seconds, priority=ct_priority, cpu=cpu)
+    ct = Cyclictest(interval_us=interval_us, duration_s=ct_seconds, priority=ct_priority, cpu=cpu, every_cpu=every_cpu)
     started = threading.Event()
 
     def on_cycle(done: int) -> None:

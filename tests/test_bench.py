@@ -75,6 +75,10 @@ def test_sustains_does_not_charge_the_bus_with_what_the_machine_lost() -> None:
     floor = {"cyclictest": {"lost_slots": 15, "p99": 40}}
     assert sustains(stalled | floor)  # 25 - 15 misses, 40 - 15 x 3 missing frames: within 10
     assert not sustains(stalled | {"cyclictest": {"lost_slots": 14}})
+    # the plant's CPU stalled, not the loop's: it explains missing frames, not the loop's misses
+    other_cpu = {"cyclictest": {"lost_slots": 0, "lost_slots_any_cpu": 15}}
+    assert sustains(stalled | {"missed": 10} | other_cpu)
+    assert not sustains(stalled | other_cpu)
     assert not sustains(stalled | {"cyclictest": {"error": "failed", "lost_slots": 15}})
 
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import gc
 import json
 import math
 import os
@@ -823,6 +824,10 @@ def run_hub(argv: Sequence[str] | None = None) -> int:
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: hub.request_stop())
+    # the start-up objects go to the permanent generation: a full collection in the middle of
+    # a frame would hold the bus for milliseconds
+    gc.collect()
+    gc.freeze()
     print(f"READY {hub.socket_path}", flush=True)
     try:
         hub.serve_forever()
