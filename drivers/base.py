@@ -80,11 +80,6 @@ class CyclicBus(Protocol):
     name: str
     joint_names: tuple[str, ...]
     counters: BusCounters
-    #: under the loop's overlapped schedule (the command computed in one cycle is sent in the
-    #: next), whether this bus's commands go out right after begin_cycle (CiA 402: RPDOs behind
-    #: the SYNC fill the wire while the drives react) or after collect (MIT: each reply answers
-    #: a command, so the previous cycle's replies are read first). Optional, default False.
-    commands_before_feedback: bool
 
     def start(self, timeout: float = 5.0) -> None:
         """Configure and enable every drive; raises DriveError naming the node on failure."""

@@ -65,9 +65,9 @@ class ControllerConfig:
     rate_hz: float = 1000.0
     params: dict[str, Any] = field(default_factory=dict)
     #: "sequential": read feedback, compute, send (one period from sample to actuation);
-    #: "overlapped": the command computed in a cycle goes out in the next one (CiA 402: right
-    #: after the SYNC; MIT: right after the replies are read), so the compute overlaps the wire,
-    #: at one period more of delay
+    #: "overlapped": the command computed in a cycle goes out in the next one, right after that
+    #: cycle's feedback is in (CiA 402: the TPDOs answering its SYNC; MIT: the replies to the
+    #: last commands), so the compute overlaps the wire, at one period more of delay
     io_schedule: str = "sequential"
     #: share of the period the loop waits for feedback, from the cycle's start (realtime)
     collect_window: float = 0.9

@@ -86,9 +86,8 @@ class ControlLoop:
         self.soft_start_s = soft_start_s
         self._emcy_seen = 0
         self.remote = remote  # hil.remote.RemoteControl: authenticated commands, applied between cycles
-        # overlapped: the command computed in a cycle is sent in the next one (CiA 402: right
-        # after its SYNC; MIT: right after its replies are read), so the compute overlaps the
-        # wire, at one period more of delay
+        # overlapped: the command computed in a cycle is sent in the next one, right after that
+        # cycle's feedback is in, so the compute overlaps the wire (one period more of delay)
         self.overlapped = overlapped
         self.collect_window = collect_window
         self.q_start: np.ndarray | None = None
@@ -149,12 +148,9 @@ class ControlLoop:
                     "node_id": st.node_id, "lifecycle": st.lifecycle.name, "state": st.state,
                     "fault": st.fault, "fault_text": st.fault_text, "error_code": st.last_error_code}, stamp)
 
-    def _send(self, tau: np.ndarray, early: bool | None = None) -> None:
-        """Send each bus its joints' torques; early=True/False: only the buses whose overlapped
-        commands go out before/after their feedback is read (CyclicBus.commands_before_feedback)."""
+    def _send(self, tau: np.ndarray) -> None:
         for bus, (_, _, _, ix) in zip(self.buses, self._parts):
-            if early is None or getattr(bus, "commands_before_feedback", False) == early:
-                bus.send_torques(tau[ix])
+            bus.send_torques(tau[ix])
 
     def run(self, n_cycles: int | None) -> LoopResult:
         """Run until n_cycles (None: until stopped), a stop request or a supervisor stop."""
@@ -195,8 +191,6 @@ class ControlLoop:
             self.frames.reset(seq)  # frames carry the record's seq, like everything recorded
             for bus in self.buses:
                 bus.begin_cycle()
-            if self.overlapped:
-                self._send(self.tau_cmd, early=True)
             # lockstep waits for the plant (determinism), but not again and again for a frame
             # that did not come last cycle: a dead drive must not stall the loop
             if self.lockstep:
@@ -212,8 +206,8 @@ class ControlLoop:
             for bus in self.buses:
                 missing += bus.collect(io_deadline)
             missing_before = missing
-            if self.overlapped:
-                self._send(self.tau_cmd, early=False)
+            if self.overlapped:  # the previous cycle's command, as soon as this cycle's feedback is in
+                self._send(self.tau_cmd)
             self._gather()
             self._check_drives(k)
             t_c0 = time.monotonic_ns()

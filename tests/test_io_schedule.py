@@ -2,8 +2,8 @@
 which cycle's command each frame on the wire carries, and in which order the frames go out.
 
 sequential: the command computed in cycle k goes out in cycle k. overlapped: it goes out in
-cycle k + 1 (CiA 402 right after that cycle's SYNC, MIT right after its replies are read), so
-the compute overlaps the wire. The recorded frames are decoded with the drivers' own codecs
+cycle k + 1, right after that cycle's feedback is read (CiA 402: the TPDOs answering its SYNC;
+MIT: the replies), so the compute overlaps the wire. The recorded frames are decoded with the drivers' own codecs
 and matched against the recorded tau_cmd, shifted by 0 and by 1 cycle: only the right shift
 explains the wire, code for code.
 """
@@ -75,8 +75,8 @@ def test_cia402_commands_go_out_in_the_cycle_the_schedule_says(tmp_path: Path, s
     right, wrong = matching(wire, expected, shift), matching(wire, expected, 1 - shift)
     assert right > 0.99 and wrong < 0.5, (right, wrong)
     order = tx_order(rec, 500)
-    if schedule == "overlapped":  # the cycle opens with SYNC and the RPDOs right behind it
-        assert order[:4] == [0x80, *RPDO1_IDS], order
+    if schedule == "overlapped":  # SYNC opens the cycle, its TPDOs are read, then the RPDOs go out
+        assert order[0] == 0x80 and order[-3:] == list(RPDO1_IDS) and set(order[1:-3]) == {"rx"}, order
     else:  # pipelined: last cycle's TPDOs are read first, the RPDOs and SYNC close the cycle
         assert order[-4:] == [*RPDO1_IDS, 0x80], order
 

@@ -108,8 +108,6 @@ class Cia402Bus:
     # canopen p402 uses 0.4 s; a lost SDO answer on a noisy bus costs one sdo_timeout more
     TIMEOUT_SWITCH_STATE_SINGLE = 2.0
     TIMEOUT_RESET_FAULT = 2.0
-    #: overlapped schedule: the RPDOs follow the SYNC at once (drivers.base.CyclicBus)
-    commands_before_feedback = True
 
     def __init__(
         self,
