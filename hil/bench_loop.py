@@ -99,6 +99,7 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
         "cyclictest_available": have_ct,
         "p99_ratio_to_cyclictest": on["p99_ratio_to_cyclictest"],
         "miss_rate": on["miss_rate"],
+        "miss_rate_beyond_machine": on["miss_rate_beyond_machine"],
         "telemetry_recording_p99_cost": _median([c - 1.0 for c in cost if c is not None]),
         "telemetry_recording_p999_cost": _median([c - 1.0 for c in cost_tail if c is not None]),
         "telemetry_recording_late_p99_cost": _median([c - 1.0 for c in late_cost if c is not None]),
@@ -132,6 +133,10 @@ def _pool(runs: list[dict[str, Any]]) -> dict[str, Any]:
     out["cycles"] = sum(r["cycles"] for r in runs)
     out["missing_frames"] = sum(r["missing_frames"] for r in runs)
     out["miss_rate"] = out["missed"] / out["cycles"] if out["cycles"] else None
+    # the machine's own share, from the floor in the same runs: slots cyclictest lost to stalls
+    out["machine_lost_slots"] = sum(int((r["cyclictest"] or {}).get("lost_slots", 0)) for r in runs)
+    out["miss_rate_beyond_machine"] = (max(0, out["missed"] - out["machine_lost_slots"]) / out["cycles"]
+                                       if out["cycles"] else None)
     ratios = series(lambda r: r["p99_ratio_to_cyclictest"])
     out["p99_ratio_to_cyclictest"] = _median(ratios)
     out["p99_ratio_to_cyclictest_spread"] = [min(ratios), max(ratios)] if ratios else None
@@ -170,7 +175,8 @@ def print_loop_report(rep: dict[str, Any], log=print) -> None:
             v = p.get(key)
             return "-" if not v else f"{v['median']:.0f} [{v['min']:.0f}..{v['max']:.0f}]"
         log(f"telemetry+recording {which}: late p50 {med('late_us_p50')}, p99 {med('late_us_p99')}, "
-            f"p99.9 {med('late_us_p999')}, max {med('late_us_max')} µs; misses {p['missed']}/{p['cycles']}; "
+            f"p99.9 {med('late_us_p999')}, max {med('late_us_max')} µs; misses {p['missed']}/{p['cycles']} "
+            f"(the machine lost {p['machine_lost_slots']} slots under cyclictest); "
             f"compute p50 {med('compute_us_p50')} µs, I/O p50 {med('io_us_p50')} µs, "
             f"cycle work p99 {med('busy_us_p99')} µs; "
             f"cyclictest p99 {med('cyclictest_us_p99')} µs; p99 ratio {_num(p['p99_ratio_to_cyclictest'])}")

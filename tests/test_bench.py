@@ -96,6 +96,7 @@ def test_bench_loop_writes_the_report(tmp_path: Path) -> None:
     rep = json.loads(out.read_text())
     assert {"p99_ratio_to_cyclictest", "miss_rate", "on", "off", "machine", "telemetry_recording_p99_cost"} <= set(rep)
     assert rep["on"]["n_runs"] == rep["off"]["n_runs"] == 1
+    assert 0.0 <= rep["miss_rate_beyond_machine"] <= rep["miss_rate"]
     run = rep["runs"]["on"][0]
     assert {"late_us", "missed", "compute_us", "io_us", "busy_us", "cyclictest"} <= set(run)
     assert run["busy_us"]["p99"] >= run["compute_us"]["p99"] > 0  # the whole cycle holds its compute
