@@ -13,6 +13,9 @@ def _add_options(p: argparse.ArgumentParser) -> None:
                    help="apply each torque this many control periods late, as the wire does (default 0)")
     p.add_argument("--quantize", default=None, metavar="Q,DQ,TAU",
                    help="measurement/command resolution: rad, rad/s, N·m (e.g. 3.8e-5,1e-3,1e-2; 0 = none)")
+    p.add_argument("--integrator", choices=("rk4", "ab4"), default="rk4",
+                   help="plant integrator at the 0.1 ms step: rk4 (ISMC.md's reference) or ab4 (RK4-started "
+                        "Adams-Bashforth 4, ~1.4x faster, agrees to ~1e-12 rad per tick; default %(default)s)")
 
 
 def _options(args: argparse.Namespace):
@@ -27,7 +30,7 @@ def _options(args: argparse.Namespace):
         if len(quanta) != 3:
             raise SimError(f"--quantize {args.quantize!r}: expected three numbers Q,DQ,TAU, got {len(quanta)}")
     return SimOptions(duration_s=args.duration, delay_periods=args.delay, q_quantum=quanta[0], dq_quantum=quanta[1],
-                      tau_quantum=quanta[2])
+                      tau_quantum=quanta[2], integrator=args.integrator)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:

@@ -116,6 +116,17 @@ def test_parse_set_errors(items, needle):
 # --- command line ----------------------------------------------------------------------------
 
 
+def test_cli_sim_integrator_choice_reaches_the_plant(tmp_path):
+    docs = {}
+    for method in ("rk4", "ab4"):
+        out = tmp_path / f"{method}.json"
+        assert main(["sim", "arm3dof", "--duration", "0.3", "--integrator", method, "--json", str(out)]) == 0
+        docs[method] = json.loads(out.read_text())
+    assert docs["rk4"]["sim"]["integrator"] == "rk4" and docs["ab4"]["sim"]["integrator"] == "ab4"
+    rms = [np.array(docs[m]["metrics"]["u_rms"], dtype=float) for m in ("rk4", "ab4")]
+    assert np.allclose(rms[0], rms[1], rtol=1e-6) and not np.array_equal(rms[0], rms[1])
+
+
 def test_cli_sim_writes_metrics_and_params(tmp_path, capsys):
     out = tmp_path / "r.json"
     code = main(["sim", "paper2dof", "--controller", "ismc", "--duration", "2.1", "--set", "K0=4",
