@@ -149,14 +149,7 @@ class HubBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel}: error frames are made by the bus, "
                                         "not sent (use the hub's fault injection)")
         frame = self._tx_frames[wire.pack_into(self._tx, msg)]
-        try:
-            self._sock.send(frame, _SEND_FLAGS)
-            return
-        except BlockingIOError:
-            pass
-        except OSError as err:
-            raise self._lost(err) from err
-        deadline = None
+        deadline = None  # computed only if the first try finds the socket full
         while True:
             try:
                 self._sock.send(frame, _SEND_FLAGS)

@@ -325,13 +325,7 @@ class Emulator:
                     msg = eb.bus.recv(timeout)
                 except can.CanError as err:
                     raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
-                now = time.monotonic()
-                if msg is not None:
-                    self.handle(eb, msg, now)
-                dev = self.device_time(now)
-                if dev >= next_poll:
-                    next_poll = min(b.group.poll(dev) for b in self.buses)
-                    self._idle(now)
+                next_poll = self._served(eb, msg, time.monotonic(), next_poll)
             return self.stats
         inbox: queue.SimpleQueue[tuple[EmulatedBus, can.Message | Exception]] = queue.SimpleQueue()
         readers = [threading.Thread(target=self._reader, args=(eb, inbox), daemon=True) for eb in self.buses]
@@ -342,16 +336,10 @@ class Emulator:
             try:
                 eb, item = inbox.get(timeout=max(0.0, min(0.05, next_poll - dev)) if next_poll else 0.05)
             except queue.Empty:
-                item = None
-            now = time.monotonic()
+                eb, item = self.buses[0], None
             if isinstance(item, Exception):
                 raise EmulatorError(f"bus {eb.bus.channel_info}: {item}") from item
-            if item is not None:
-                self.handle(eb, item, now)
-            dev = self.device_time(now)
-            if dev >= next_poll:
-                next_poll = min(b.group.poll(dev) for b in self.buses)
-                self._idle(now)
+            next_poll = self._served(eb, item, time.monotonic(), next_poll)
         return self.stats
 
     def _run_select(self, fds: list[int]) -> EmulatorStats:
@@ -373,13 +361,7 @@ class Emulator:
                     msg = eb.bus.recv(0.0)
                 except can.CanError as err:
                     raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
-                now = time.monotonic()
-                if msg is not None:
-                    self.handle(eb, msg, now)
-                dev = self.device_time(now)
-                if dev >= next_poll:
-                    next_poll = min(b.group.poll(dev) for b in self.buses)
-                    self._idle(now)
+                next_poll = self._served(eb, msg, time.monotonic(), next_poll)
             if not ready:
                 now = time.monotonic()
                 dev = self.device_time(now)
@@ -387,6 +369,17 @@ class Emulator:
                     next_poll = min(b.group.poll(dev) for b in self.buses)
                     self._idle(now)
         return self.stats
+
+    def _served(self, eb: EmulatedBus, msg: can.Message | None, now: float, next_poll: float) -> float:
+        """Handle one frame (or none: a timeout), then run the drives' timers when due;
+        returns when they are next due (device time)."""
+        if msg is not None:
+            self.handle(eb, msg, now)
+        dev = self.device_time(now)
+        if dev >= next_poll:
+            next_poll = min(b.group.poll(dev) for b in self.buses)
+            self._idle(now)
+        return next_poll
 
     def _idle(self, now: float) -> None:
         """After the drives' timers ran: a realtime arm keeps moving (or is braked) with no frames."""
