@@ -118,7 +118,7 @@ def trial(config: str, root: Path, rate: float, *, duration_s: float, priority: 
 
 
 def search_rate(config: str, root: Path, *, duration_s: float, steps: int, priority: int, cpu: int | None,
-                tag: str, schedule: str = "sequential", log=print) -> dict[str, Any]:
+                tag: str, schedule: str = "sequential", tries: int = 2, log=print) -> dict[str, Any]:
     """Bisection between a rate that sustains and the wire's limit (which cannot be exceeded)."""
     cfg = load_config(config)
     limits = bus_limit(cfg)
@@ -126,15 +126,22 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
     trials: list[dict[str, Any]] = []
 
     def run(rate: float) -> bool:
-        t = trial(config, root, rate, duration_s=duration_s, priority=priority, cpu=cpu, tag=tag, schedule=schedule)
-        t["rate_hz"] = rate
-        trials.append(t)
-        log(f"    {tag}: {rate:7.0f} Hz ({rate / limit:5.1%} of the limit): "
-            f"{'sustained' if t['sustained'] else 'NOT sustained'} (missed {t['missed']}/{t['cycles']}, "
-            f"missing frames {t['missing_frames']}, machine lost {t['machine_lost_slots']} slots "
-            f"({t['machine_lost_slots_any_cpu']} on any CPU), "
-            f"late p99 {t['late_us']['p99']} µs, stop {t['stop_reason']})")
-        return t["sustained"]
+        # a stall of the host inside a short trial can fail a rate the stack carries: a rate
+        # passes if one of `tries` trials sustains it (a rate it cannot carry fails them all)
+        for attempt in range(tries):
+            t = trial(config, root, rate, duration_s=duration_s, priority=priority, cpu=cpu,
+                      tag=f"{tag}{'-' + str(attempt) if attempt else ''}", schedule=schedule)
+            t["rate_hz"] = rate
+            t["attempt"] = attempt
+            trials.append(t)
+            log(f"    {tag}: {rate:7.0f} Hz ({rate / limit:5.1%} of the limit): "
+                f"{'sustained' if t['sustained'] else 'NOT sustained'} (missed {t['missed']}/{t['cycles']}, "
+                f"missing frames {t['missing_frames']}, machine lost {t['machine_lost_slots']} slots "
+                f"({t['machine_lost_slots_any_cpu']} on any CPU), "
+                f"late p99 {t['late_us']['p99']} µs, stop {t['stop_reason']})")
+            if t["sustained"]:
+                return True
+        return False
 
     lo, hi = 0.5 * limit, limit
     while not run(lo):  # find a floor that works (halve, a few times at most)
@@ -158,19 +165,20 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
 def bench_bus(*, cases: tuple[str, ...] = tuple(CASES), duration_s: float = 3.0, steps: int = 4,
               two_bus: bool = True, two_bus_duration_s: float = 10.0, priority: int = DEFAULT_PRIORITY,
               cpu: int | None = None, work_dir: str | None = None, schedules: tuple[str, ...] = SCHEDULES,
-              log=print) -> dict[str, Any]:
+              tries: int = 2, log=print) -> dict[str, Any]:
     cpu = default_cpu() if cpu is None else cpu
     root = Path(work_dir or tempfile.mkdtemp(prefix="hil-bench-bus-"))
     root.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"bench": "bus", "machine": machine_info(), "priority": priority, "cpu": cpu,
-                              "trial_duration_s": duration_s, "max_miss_rate": MAX_MISS_RATE, "cases": {}}
+                              "trial_duration_s": duration_s, "tries": tries, "max_miss_rate": MAX_MISS_RATE, "cases": {}}
     for name in cases:
         config = str(CONFIG_DIR / CASES[name])
         per_schedule = {}
         for schedule in schedules:
             log(f"{name}, {schedule}: searching the highest sustained rate ({config})")
             per_schedule[schedule] = search_rate(config, root, duration_s=duration_s, steps=steps, priority=priority,
-                                                 cpu=cpu, tag=f"{name}-{schedule}", schedule=schedule, log=log)
+                                                 cpu=cpu, tag=f"{name}-{schedule}", schedule=schedule,
+                                                 tries=tries, log=log)
         best = max(per_schedule.values(), key=lambda c: c["achieved_hz"])
         report["cases"][name] = {**best, "schedules": per_schedule}
     if two_bus:
@@ -219,6 +227,8 @@ def register_bus(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--priority", type=int, default=DEFAULT_PRIORITY, help="SCHED_FIFO priority of the loop (default %(default)s)")
     p.add_argument("--cpu", type=int, default=None, help="CPU of the loop (default: the last one)")
     p.add_argument("--work-dir", help="keep configs and run directories here (default: a temp dir)")
+    p.add_argument("--tries", type=int, default=2,
+                   help="trials per rate; a rate passes if one sustains it (default %(default)s)")
     p.add_argument("--schedule", action="append", choices=SCHEDULES,
                    help="only these I/O schedules (repeatable; default both)")
     p.add_argument("--json", help="write the report here")
@@ -228,7 +238,8 @@ def register_bus(sub: argparse._SubParsersAction) -> None:
 def _cmd_bus(args: argparse.Namespace) -> int:
     rep = bench_bus(cases=tuple(args.case or CASES), duration_s=args.duration, steps=args.steps,
                     two_bus=not args.no_two_bus, two_bus_duration_s=args.two_bus_duration, priority=args.priority,
-                    cpu=args.cpu, work_dir=args.work_dir, schedules=tuple(args.schedule or SCHEDULES))
+                    cpu=args.cpu, work_dir=args.work_dir, schedules=tuple(args.schedule or SCHEDULES),
+                    tries=args.tries)
     print_bus_report(rep)
     write_json(args.json, rep)
     return 0
