@@ -15,7 +15,8 @@ What is replayed, per cycle k (mirroring hil.runtime.ControlLoop.run):
    count and limits the torque; a stop zeroes tau_cmd as in the loop.
 4. tau_ctrl and tau_cmd are compared with the record as float64 bit patterns (two NaNs count
    as equal: JSON carries no NaN payload), and the first command frame per joint of the cycle
-   (RPDO1 / MIT command) must equal the bytes re-encoded from the recorded tau_cmd.
+   (RPDO1 / MIT command) must equal the bytes re-encoded from the recorded tau_cmd (under the
+   overlapped I/O schedule: the previous cycle's tau_cmd, zero in cycle 0).
 
 A drive fault or bus-off stop is decided from drive status, not from q/dq: a cycle recorded
 with the stopping flag that the replayed supervisor did not stop on is replayed as stopped.
@@ -274,9 +275,12 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
         result.notes.append(f"controller parameters differ from the recorded ones: {', '.join(bad)}")
     supervisor = make_supervisor(cfg, injected)
     clock = meta.get("clock", "lockstep")
+    # overlapped: the command frames of a cycle carry the previous cycle's torque
+    overlapped = meta.get("io_schedule", "sequential") == "overlapped"
     dt = make_pacer(clock, 1.0 / rate).period_ns / 1e9  # the loop's dt, exactly
 
     n = len(cfg.joints)
+    sent = np.zeros(n) if overlapped else None  # overlapped: what this cycle's command frames carry
     groups = group_joints(cfg)
     sides = [(g.bus_index, np.array(g.indices), _Cia402Side(g) if g.protocol == "cia402" else _MitSide(g))
              for g in groups]
@@ -366,15 +370,18 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
             tau_cmd[:] = 0.0
         diverged |= _compare(result, k, names, "tau_ctrl", row["tau_ctrl"], np.asarray(tau_ctrl, dtype=float))
         diverged |= _compare(result, k, names, "tau_cmd", row["tau_cmd"], tau_cmd)
+        on_wire = row["tau_cmd"] if sent is None else sent
         for bus, ix, side in sides:
             for local, i in enumerate(ix):
-                expected = side.encode(local, float(row["tau_cmd"][i]))
+                expected = side.encode(local, float(on_wire[i]))
                 got = commands.get(int(i))
                 if got != expected:
                     diverged = True
                     if result.first_divergence is None:
                         result.first_divergence = Divergence(k, names[i], "command_frame",
                                                              None if got is None else got.hex(), expected.hex())
+        if sent is not None:
+            sent = np.array(row["tau_cmd"], dtype=float)
         result.cycles_compared += 1
         if diverged:
             result.divergent_cycles += 1

@@ -108,6 +108,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
     mcap_path = out / "run.mcap"
     metadata = {"robot": cfg.robot, "config": str(Path(cfg.path).resolve()), "scenario": cfg.scenario.name,
                 "controller": cfg.controller.name, "clock": opts.clock, "rate_hz": str(rate),
+                "io_schedule": cfg.controller.io_schedule,
                 "params": json.dumps(params_dict(controller)),
                 "faults": json.dumps(list(opts.faults))}  # injected controller faults: replay needs them
     recorder = RecorderSpec(path=str(mcap_path), robot=cfg.robot, joint_names=cfg.joint_names,

@@ -23,6 +23,7 @@ from hil.bench_common import config_variant
 from hil.buses import cia402_joints, group_joints, mit_motors
 from hil.config import load_config
 from hil.readback import read_recording
+from hil.replay import replay
 from tests.conftest import CONFIGS, REPO
 
 DURATION_S = 1.0
@@ -74,6 +75,7 @@ def test_cia402_commands_go_out_in_the_cycle_the_schedule_says(tmp_path: Path, s
     # the torque changes by less than a code from one cycle to the next: most cycles still differ
     right, wrong = matching(wire, expected, shift), matching(wire, expected, 1 - shift)
     assert right > 0.99 and wrong < 0.5, (right, wrong)
+    assert replay(result["recording"]).identical  # the replay knows which cycle each frame carries
     order = tx_order(rec, 500)
     if schedule == "overlapped":  # SYNC opens the cycle, its TPDOs are read, then the RPDOs go out
         assert order[0] == 0x80 and order[-3:] == list(RPDO1_IDS) and set(order[1:-3]) == {"rx"}, order
@@ -98,5 +100,6 @@ def test_mit_commands_go_out_in_the_cycle_the_schedule_says(tmp_path: Path, sche
     expected = np.array([[code(float(t), m) for t, m in zip(row, motors)] for row in rec.cycles["tau_cmd"]])
     right, wrong = matching(wire, expected, shift), matching(wire, expected, 1 - shift)
     assert right > 0.99 and wrong < 0.5, (right, wrong)
+    assert replay(result["recording"]).identical
     order = tx_order(rec, 500)
     assert order == ["rx"] * 3 + list(ids), order  # replies read, then the commands
