@@ -5,6 +5,7 @@ summary's numbers come from the recording read back, so a demo also proves the r
 """
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -64,8 +65,38 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def choose_zenoh_listen(cfg: HilConfig, requested: str | None, warn: Callable[[str], None]) -> str | None:
-    """The configured endpoint, or a free loopback port if another run already holds it."""
+class PortClaim:
+    """An exclusive flock on /tmp/hil-zenoh-<port>.lock, held for a whole demo.
+
+    Checking that a port is free and binding it are seconds apart (the controller binds when
+    its recording process starts): two demos started together would both see 7447 free. The
+    lock closes that race between demos; the bind check still catches anything else on it.
+    """
+
+    def __init__(self, port: int) -> None:
+        self.path = Path(tempfile.gettempdir()) / f"hil-zenoh-{port}.lock"
+        self._file: Any = None
+
+    def acquire(self) -> bool:
+        f = open(self.path, "a+")
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            return False
+        self._file = f
+        return True
+
+    def release(self) -> None:
+        if self._file is not None:
+            self._file.close()  # closing drops the lock
+            self._file = None
+
+
+def choose_zenoh_listen(cfg: HilConfig, requested: str | None, warn: Callable[[str], None],
+                        claims: list[PortClaim] | None = None) -> str | None:
+    """The configured endpoint, or a free loopback port if another run already holds it (or
+    claimed it: `claims` receives the PortClaim to hold until the run ends)."""
     if requested:
         return requested
     if not cfg.telemetry.enabled or cfg.telemetry.zenoh_config or not cfg.telemetry.listen:
@@ -73,11 +104,19 @@ def choose_zenoh_listen(cfg: HilConfig, requested: str | None, warn: Callable[[s
     endpoint = cfg.telemetry.listen[0]
     proto, _, addr = endpoint.partition("/")
     host, _, port = addr.rpartition(":")
-    if proto == "tcp" and port.isdigit() and not port_free(host.strip("[]"), int(port)):
-        alternative = f"tcp/127.0.0.1:{free_port()}"
-        warn(f"{endpoint} is in use (another hil run?): telemetry listens on {alternative} instead")
-        return alternative
-    return None
+    if proto != "tcp" or not port.isdigit():
+        return None
+    claim = PortClaim(int(port))
+    if claim.acquire() and port_free(host.strip("[]"), int(port)):
+        if claims is not None:
+            claims.append(claim)
+        else:
+            claim.release()
+        return None
+    claim.release()
+    alternative = f"tcp/127.0.0.1:{free_port()}"
+    warn(f"{endpoint} is in use (another hil run?): telemetry listens on {alternative} instead")
+    return alternative
 
 
 def parse_bus_override(text: str) -> tuple[str, str, str]:
@@ -99,6 +138,7 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
     logs.mkdir(exist_ok=True)
     sockets = Path(tempfile.mkdtemp(prefix="hil-", dir="/tmp"))
     children: list[Child] = []
+    claims: list[PortClaim] = []  # the telemetry port, held until the run ends
     overrides: dict[str, tuple[str, str]] = {}
     for text in opts.bus_overrides:
         name, interface, channel = parse_bus_override(text)
@@ -138,7 +178,8 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
                              log_path=str(logs / "plant.log"))
         children.append(plant)
         plant.wait_line("READY", PLANT_READY_TIMEOUT_S)
-        listen = choose_zenoh_listen(cfg, opts.zenoh_listen, lambda m: console.print(f"[yellow]warning:[/] {m}"))
+        listen = choose_zenoh_listen(cfg, opts.zenoh_listen, lambda m: console.print(f"[yellow]warning:[/] {m}"),
+                                     claims)
         run_args = ["run", "--config", cfg.path, "--clock", opts.clock, "--duration", str(opts.duration_s),
                     "--out", str(out), "--summary-json", str(out / "controller.json"), "--progress", *bus_args]
         if listen:
@@ -194,6 +235,7 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             raise DemoError(f"the controller stopped before its first cycle (exit {code}): "
                             f"{last[-1] if last else _tail(ctrl)} (logs: {logs})")
         result = demo_result(cfg, opts, out, summary)
+        result["zenoh_listen"] = listen or (cfg.telemetry.listen[0] if cfg.telemetry.listen else None)
         result["exit_code"] = code
         result["faults"] = list(opts.faults)
         plant_stats = out / "plant.json"
@@ -206,6 +248,8 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
     finally:
         for c in children:
             c.close()
+        for claim in claims:
+            claim.release()
         shutil.rmtree(sockets, ignore_errors=True)
 
 
@@ -344,6 +388,8 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
     console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
     console.print(f"record {result['recording']}")
     if result.get("telemetry"):
-        console.print(f"zenoh  {result['telemetry']}/**  (watch with: uv run hil monitor)")
+        default = result.get("zenoh_listen") in (None, "tcp/127.0.0.1:7447")
+        watch = "uv run hil monitor" + ("" if default else f" --connect {result['zenoh_listen']}")
+        console.print(f"zenoh  {result['telemetry']}/**  (watch with: {watch})")
     if result.get("exit_code"):
         console.print(f"[red]stopped: {result.get('stop_reason')}: {result.get('error', '')}[/]")

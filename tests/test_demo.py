@@ -159,3 +159,26 @@ def test_candump_log_agrees_with_the_recording(tmp_path: Path) -> None:
         assert msg.arbitration_id == row["can_id"]
         assert bytes(msg.data) == bytes(row["data"][: row["dlc"]])
         assert msg.is_rx == (row["tx"] == 0)
+
+
+def test_two_demos_never_pick_the_same_telemetry_port(tmp_path: Path) -> None:
+    """The port check and the controller's bind are seconds apart: a claim (flock) held by the
+    first demo sends a second one, started in the meantime, to another port."""
+    from hil.config import load_config
+    from hil.demo import choose_zenoh_listen
+    from tests._hil_records import free_port
+
+    port = free_port()
+    text = (CONFIGS / "arm3dof.toml").read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    (tmp_path / "scenarios").symlink_to(CONFIGS / "scenarios")
+    (tmp_path / "c.toml").write_text(text)
+    cfg = load_config(tmp_path / "c.toml")
+    warnings: list[str] = []
+    first: list = []
+    assert choose_zenoh_listen(cfg, None, warnings.append, first) is None  # the configured port, now claimed
+    second = choose_zenoh_listen(cfg, None, warnings.append, [])
+    assert second and second != f"tcp/127.0.0.1:{port}" and "in use" in warnings[0]
+    first[0].release()
+    again: list = []
+    assert choose_zenoh_listen(cfg, None, warnings.append, again) is None  # released: free again
+    again[0].release()
