@@ -32,6 +32,7 @@ reason), and again by ``apply_pending`` when the loop applies it (``record`` is 
 """
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -42,7 +43,7 @@ from typing import Any, NamedTuple, Protocol
 import zenoh
 
 from controller.errors import ParameterError
-from controller.registry import CONTROLLERS, allowed_keys, make_controller
+from controller.registry import CONTROLLERS, allowed_keys, make_controller, params_dict
 from hil.commands import (DEFAULT_QUEUE_DEPTH, Command, CommandLimits, CommandQueue, CommandRejected,
                           CommandServer, CommandSettings, Recorder, Verb, check_credentials_file, start_commands)
 from hil.errors import ConfigError
@@ -50,6 +51,11 @@ from hil.validate import Table
 
 DEFAULT_COMMANDS_ENDPOINT = CommandSettings().listen[0]
 _NO_RESULTS: tuple = ()
+
+
+#: event name of a gain change's resolved parameters (JSON), stamped with the cycle after which
+#: the new controller took over
+PARAMS_EVENT = "rpc.params"
 
 
 @dataclass(frozen=True)
@@ -276,6 +282,8 @@ class RemoteControl:
             results.append(result)
             if self.record is not None:
                 self.record("info" if result.applied else "warning", "rpc", result.message, stamp_ns)
+                if cmd.verb is Verb.GAIN:  # the new controller's whole parameter set: what hil replay rebuilds
+                    self.record("info", PARAMS_EVENT, json.dumps(params_dict(loop.controller)), stamp_ns)
         return results
 
     @property

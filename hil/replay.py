@@ -20,6 +20,8 @@ What is replayed, per cycle k (mirroring hil.runtime.ControlLoop.run):
 
 A drive fault or bus-off stop is decided from drive status, not from q/dq: a cycle recorded
 with the stopping flag that the replayed supervisor did not stop on is replayed as stopped.
+A remote gain change (hil.remote) is replayed from its recorded parameters, after the cycle
+that applied it, as the loop applied it.
 """
 from __future__ import annotations
 
@@ -274,6 +276,7 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
                                              {k: rebuilt.get(k) for k in bad})
         result.notes.append(f"controller parameters differ from the recorded ones: {', '.join(bad)}")
     supervisor = make_supervisor(cfg, injected)
+    swaps = _gain_changes(rec.events)  # cycle stamp -> the parameters a remote gain change put in force
     clock = meta.get("clock", "lockstep")
     # overlapped: the command frames of a cycle carry the previous cycle's torque
     overlapped = meta.get("io_schedule", "sequential") == "overlapped"
@@ -382,11 +385,26 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
                                                              None if got is None else got.hex(), expected.hex())
         if sent is not None:
             sent = np.array(row["tau_cmd"], dtype=float)
+        for new_params in swaps.get(int(row["stamp_ns"]), ()):  # applied between cycles, as the loop does
+            controller = _build_controller(cfg, name, new_params, rate)
+            result.notes.append(f"cycle {k}: remote gain change applied ({len(new_params)} parameters)")
         result.cycles_compared += 1
         if diverged:
             result.divergent_cycles += 1
             result.identical = False
     return result
+
+
+def _gain_changes(events: np.ndarray) -> dict[int, list[dict[str, Any]]]:
+    """The recorded remote gain changes (hil.remote.PARAMS_EVENT), by the stamp of the cycle
+    after which the new controller took over."""
+    from hil.remote import PARAMS_EVENT
+
+    out: dict[int, list[dict[str, Any]]] = {}
+    for ev in events:
+        if str(ev["name"]) == PARAMS_EVENT:
+            out.setdefault(int(ev["stamp_ns"]), []).append(json.loads(str(ev["message"])))
+    return out
 
 
 def _gather(sides: list, parts: dict, q: np.ndarray, dq: np.ndarray) -> None:

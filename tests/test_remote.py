@@ -4,6 +4,7 @@ the arm3dof URDF) through apply_pending."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import queue
 import threading
 from pathlib import Path
@@ -14,10 +15,10 @@ import zenoh
 
 from controller.base import Measurement, Reference
 from controller.model import RobotModel
-from controller.registry import make_controller
+from controller.registry import make_controller, params_dict
 from hil.commands import CommandRejected, client_zenoh_config, send_command
 from hil.errors import ConfigError
-from hil.remote import CommandsConfig, RemoteControl, parse_commands_table
+from hil.remote import PARAMS_EVENT, CommandsConfig, RemoteControl, parse_commands_table
 from hil.validate import Table
 from hil.zenoh_config import make_zenoh_config
 
@@ -179,9 +180,10 @@ def test_authenticated_gain_change_applies_between_cycles_and_keeps_state(servic
     tau_next, _ = loop.cycle()
     assert np.array_equal(tau_next, tau_expected)
     events = _events(records)
-    assert [e[:2] for e in events] == [("info", "rpc"), ("info", "rpc")]
+    assert [e[:2] for e in events] == [("info", "rpc"), ("info", "rpc"), ("info", PARAMS_EVENT)]
     assert "accepted" in events[0][2] and "applied" in events[1][2]
-    assert events[1][3] == 1_700_000_000_000_000_000 + 51  # stamped with the cycle that applied it
+    assert events[1][3] == events[2][3] == 1_700_000_000_000_000_000 + 51  # stamped with the cycle that applied it
+    assert json.loads(events[2][2]) == params_dict(expected)  # what hil replay rebuilds the controller from
 
 
 def test_out_of_range_and_inconsistent_gains_are_refused_with_the_reason(service):
