@@ -169,7 +169,9 @@ def test_rpdo_cob_id_change_while_operational_reroutes(buses) -> None:
     assert group.torques()[0] == SCALING.permille_to_torque(300)
 
 
-def test_sync_sends_every_drives_tpdos_in_drive_order_sampled_before_the_latched_commands(buses) -> None:
+def test_sync_sends_every_drives_tpdos_in_arbitration_order_sampled_before_the_latched_commands(buses) -> None:
+    """Three drives are three CAN nodes: after a SYNC their TPDOs arbitrate by id, so every
+    TPDO1 goes before any TPDO2 (one bus client is one FIFO at the hub: the group orders them)."""
     host, device = buses
     group = Cia402DeviceGroup(device, [Cia402Joint(f"j{n}", n, SCALING) for n in (1, 2, 3)])
     step = Step(host, device, group)
@@ -186,9 +188,9 @@ def test_sync_sends_every_drives_tpdos_in_drive_order_sampled_before_the_latched
     for n in (1, 2, 3):
         step.send(0x200 + n, codec.encode_rpdo1(0x0F, 100 * n))
     frames = [(f.arbitration_id, bytes(f.data)) for f in step.send(0x080)]
-    assert [i for i, _ in frames] == [0x181, 0x281, 0x182, 0x282, 0x183, 0x283]
+    assert [i for i, _ in frames] == [0x181, 0x182, 0x183, 0x281, 0x282, 0x283]
     statusword = (0x0627 | 0x0010).to_bytes(2, "little")  # operation enabled + voltage enabled
-    for i, data in frames[1::2]:
+    for i, data in frames[3:]:
         assert data == statusword + (0).to_bytes(2, "little", signed=True)  # torque before this SYNC's RPDO
     assert group.torques().tolist() == [SCALING.permille_to_torque(100 * n) for n in (1, 2, 3)]
 

@@ -124,6 +124,8 @@ def test_realtime_two_sync_buses_answer_first_and_integrate_once_both_answered()
             while host_bus.recv(0.0) is not None:
                 pass
         sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+        if emulator._answered:  # the reader threads' order let one bus's SYNC open a round: close it
+            emulator._integrate_cycle()
         t_sync = emulator._t0 + plant.t + 2e-3  # SYNC two periods after the arm's time
         t_before, q_before = plant.t, plant.q
         emulator.handle(emulated[0], sync, t_sync)

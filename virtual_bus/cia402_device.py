@@ -65,6 +65,11 @@ _SUPPORTED_MODES = (0, 10)  # no mode, cyclic synchronous torque
 _POLL_IDLE_S = 1.0
 
 
+
+def _by_id(frame: tuple[int, bytes]) -> int:
+    """Arbitration order of 11-bit data frames: the lower id wins."""
+    return frame[0]
+
 class _InertTask:
     """Stands in for python-can's periodic task: heartbeats come from poll(now)."""
 
@@ -637,8 +642,14 @@ class Cia402DeviceGroup:
                 sampled()
             return
         self._routes()
-        send = self._send
-        synced = [drive for drive in self._drives if drive.sample_tpdos(send)]
+        # each drive is its own CAN node: what they all have pending after a SYNC arbitrates by
+        # id, so every TPDO1 (0x18x) goes before any TPDO2 (0x28x); one bus client is one FIFO
+        # at the hub, so the order is made here
+        pending: list[tuple[int, bytes]] = []
+        synced = [drive for drive in self._drives if drive.sample_tpdos(lambda i, d: pending.append((i, d)))]
+        pending.sort(key=_by_id)
+        for can_id, data in pending:
+            self._send(can_id, data)
         if sampled is not None:
             sampled()
         for drive in synced:
