@@ -112,7 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--priority", type=int, default=None,
                    help="SCHED_FIFO priority of the controller's loop, the hub and the plant get 10 less "
                         "(default in realtime: 80 where permitted, else 0; 0 = off)")
-    p.add_argument("--cpu", type=int, default=None, help="pin the controller's loop to this CPU")
+    p.add_argument("--cpu", type=int, default=None,
+                   help="pin the controller's loop to this CPU (default in realtime with SCHED_FIFO: the last CPU)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="the controller alone, against drives on the configured buses")

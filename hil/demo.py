@@ -43,10 +43,17 @@ class DemoOptions:
     faults: tuple[str, ...] = ()
     zenoh_listen: str | None = None
     priority: int | None = None  # SCHED_FIFO of the controller (hub, plant: 10 less); None = auto, 0 = off
-    cpu: int | None = None  # pin the controller to this CPU (`hil run --cpu`)
+    cpu: int | None = None  # pin the controller to this CPU (`hil run --cpu`); None = auto (the last, in realtime)
     on_cycle: Callable[[int], None] | None = None  # called with the cycle count at each PROGRESS line
     candump: str | None = None  # also write the bus traffic as .log / .asc / .blf
     on_started: Callable[[dict[str, int]], None] | None = None  # pids of the children once all run
+
+
+def default_loop_cpu() -> int | None:
+    """The last CPU this process may use, when there are at least two (the hub and the plant
+    keep the others); None on one CPU (pinning would only take the emulator's CPU away)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return cpus[-1] if len(cpus) >= 2 else None
 
 
 def port_free(host: str, port: int) -> bool:
@@ -190,8 +197,11 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             run_args += ["--candump", str(Path(opts.candump).resolve())]
         if priority > 0:
             run_args += ["--priority", str(priority)]
-        if opts.cpu is not None:
-            run_args += ["--cpu", str(opts.cpu)]
+        cpu = opts.cpu
+        if cpu is None and priority > 0:  # auto: the loop on the last CPU (measured: 5-12 % -> 0.6-1.4 % missed)
+            cpu = default_loop_cpu()
+        if cpu is not None:
+            run_args += ["--cpu", str(cpu)]
         ctrl = Child.python("controller", "hil.cli", run_args, log_path=str(logs / "controller.log"))
         children.append(ctrl)
         if opts.on_started is not None:
@@ -236,6 +246,7 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
                             f"{last[-1] if last else _tail(ctrl)} (logs: {logs})")
         result = demo_result(cfg, opts, out, summary)
         result["zenoh_listen"] = listen or (cfg.telemetry.listen[0] if cfg.telemetry.listen else None)
+        result["realtime"] = {"priority": priority, "emulator_priority": emulator_priority, "controller_cpu": cpu}
         result["exit_code"] = code
         result["faults"] = list(opts.faults)
         plant_stats = out / "plant.json"

@@ -182,3 +182,17 @@ def test_two_demos_never_pick_the_same_telemetry_port(tmp_path: Path) -> None:
     again: list = []
     assert choose_zenoh_listen(cfg, None, warnings.append, again) is None  # released: free again
     again[0].release()
+
+
+def test_the_loop_cpu_default_is_the_last_one_and_none_on_a_single_cpu() -> None:
+    import os
+
+    from hil.demo import default_loop_cpu
+
+    allowed = os.sched_getaffinity(0)
+    try:
+        assert default_loop_cpu() == (max(allowed) if len(allowed) >= 2 else None)
+        os.sched_setaffinity(0, {min(allowed)})
+        assert default_loop_cpu() is None  # pinning would only take the emulator's CPU away
+    finally:
+        os.sched_setaffinity(0, allowed)
