@@ -94,6 +94,10 @@ class CyclicBus(Protocol):
         frames are counted and ignored, never raised.
         """
 
+    def missing_joints(self) -> tuple[str, ...]:
+        """The joints whose feedback did not arrive by the last collect's deadline (for the
+        message of a lost-feedback stop; cheap, no I/O)."""
+
     def feedback(self, position: np.ndarray, velocity: np.ndarray, torque: np.ndarray) -> None:
         """Write the latest joint-side feedback (rad, rad/s, N·m) into the given arrays."""
 

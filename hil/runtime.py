@@ -103,6 +103,14 @@ class ControlLoop:
     def request_stop(self) -> None:
         self.stop_requested = True
 
+    def _missing_joints(self) -> list[str]:
+        """The joints without fresh feedback, per bus (for a lost-feedback stop's message)."""
+        names: list[str] = []
+        for bus in self.buses:
+            missing = getattr(bus, "missing_joints", None)
+            names += [f"{n} on {bus.name}" for n in missing()] if missing is not None else []
+        return names
+
     def _gather(self) -> None:
         for bus, (q, dq, tau, ix) in zip(self.buses, self._parts):
             bus.feedback(q, dq, tau)
@@ -220,7 +228,7 @@ class ControlLoop:
                 if t < self.soft_start_s:
                     ref = blend(ref, self.q_start, t, self.soft_start_s)
                     soft = FLAG_SOFT_START
-            reason = self.supervisor.check_feedback(self.q, self.dq, missing)
+            reason = self.supervisor.check_feedback(self.q, self.dq, missing, self._missing_joints)
             # the controller gets the time that really passed since its last step (ros2_control
             # #1574), bounded; on stale feedback it is not stepped and the last command is held
             step_dt = controller_step(missing, k, last_step_k, dt)

@@ -6,6 +6,7 @@ torque to send and, if the robot must stop, why. The runtime carries out the sto
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,12 +78,16 @@ class Supervisor:
             self.reason, self.detail = reason, detail
         return self.reason
 
-    def check_feedback(self, q: np.ndarray, dq: np.ndarray, missing: int) -> StopReason:
-        """Called every cycle after the feedback arrived (or did not)."""
+    def check_feedback(self, q: np.ndarray, dq: np.ndarray, missing: int,
+                       who: Callable[[], Sequence[str]] | None = None) -> StopReason:
+        """Called every cycle after the feedback arrived (or did not); `who` names the silent
+        joints, asked only when they stop the robot."""
         self._missing_streak = self._missing_streak + 1 if missing else 0
         if self._missing_streak >= self.missing_frame_limit:
+            names = list(who()) if who is not None else []
             return self._stop(StopReason.FEEDBACK_LOST,
-                              f"no feedback from {missing} joint(s) for {self._missing_streak} consecutive cycles")
+                              f"no feedback from {', '.join(names) if names else f'{missing} joint(s)'} "
+                              f"for {self._missing_streak} consecutive cycles")
         for (lo, hi, vmax), x, v in zip(self._bounds, q.tolist(), dq.tolist()):
             if not (lo <= x <= hi and -vmax <= v <= vmax):
                 return self._check_state(q, dq)

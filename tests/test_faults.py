@@ -64,7 +64,7 @@ def test_drive_fault_stops_with_drive_fault_code(tmp_path: Path) -> None:
 
 def test_heartbeat_loss_stops_on_lost_feedback(tmp_path: Path) -> None:
     result = demo(tmp_path, 2.0, "heartbeat_loss:joint1,0.5")
-    assert_safe_stop(result, StopReason.FEEDBACK_LOST, "no feedback")
+    assert_safe_stop(result, StopReason.FEEDBACK_LOST, "no feedback from joint1 (node 1) on can0 for 20 consecutive")
     cycles = read_recording(result["recording"]).cycles
     assert cycles["missing"][-1] >= 1
 

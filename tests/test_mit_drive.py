@@ -244,10 +244,12 @@ def test_missing_reply_counted_at_deadline(rig: Rig) -> None:
     rig.host.start(WAIT)
     rig.cycle([0.0, 0.0, 0.0])
     assert rig.host.collect(time.monotonic() + WAIT) == 0  # the replies to that cycle
+    assert rig.host.missing_joints() == ()
     rig.dev.close()  # the motors go silent
     rig.host.send_torques([0.0, 0.0, 0.0])
     assert rig.host.collect(time.monotonic() + 0.05) == 3
     assert rig.host.counters.missing == 3
+    assert rig.host.missing_joints() == tuple(f"{m.name} (id 0x{m.motor_id:X})" for m in rig.host.motors)
     assert rig.host.collect(time.monotonic()) == 3  # deadline already passed: no blocking
     rig.host.stop()
 

@@ -59,4 +59,7 @@ def test_lost_feedback_wins_after_the_streak() -> None:
     sup = Supervisor(LIMITS, missing_frame_limit=3, joint_names=NAMES)
     q, dq = np.zeros(3), np.zeros(3)
     assert [sup.check_feedback(q, dq, 1) for _ in range(3)] == [StopReason.NONE, StopReason.NONE, StopReason.FEEDBACK_LOST]
-    assert "3 consecutive cycles" in sup.detail
+    assert sup.detail == "no feedback from 1 joint(s) for 3 consecutive cycles"
+    named = Supervisor(LIMITS, missing_frame_limit=1, joint_names=NAMES)
+    assert named.check_feedback(q, dq, 1, lambda: ["joint2 (node 2) on can0"]) is StopReason.FEEDBACK_LOST
+    assert named.detail == "no feedback from joint2 (node 2) on can0 for 1 consecutive cycles"

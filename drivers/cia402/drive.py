@@ -492,6 +492,10 @@ class Cia402Bus:
         self.counters.missing += self._missing
         return self._missing
 
+    def missing_joints(self) -> tuple[str, ...]:
+        """Joints (with node ids) whose TPDO1 of this cycle has not arrived."""
+        return tuple(f"{j.name} (node {j.node_id})" for j, fresh in zip(self._joints, self._fresh) if not fresh)
+
     def feedback(self, position: np.ndarray, velocity: np.ndarray, torque: np.ndarray) -> None:
         """Latest joint-side rad, rad/s (TPDO1, every SYNC) and N·m (TPDO2, every 10th SYNC)."""
         for i, joint in enumerate(self._joints):

@@ -302,6 +302,10 @@ class MitBus:
             self.counters.missing += missing
         return missing
 
+    def missing_joints(self) -> tuple[str, ...]:
+        """Motors (with ids) whose reply to the last command has not arrived."""
+        return tuple(f"{m.name} (id 0x{m.motor_id:X})" for m, fresh in zip(self.motors, self._fresh) if not fresh)
+
     def feedback(self, position: np.ndarray, velocity: np.ndarray, torque: np.ndarray) -> None:
         """Latest joint-side state: rad, rad/s, N·m (the reply's measured torque)."""
         position[:] = self._q
