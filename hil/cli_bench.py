@@ -9,7 +9,7 @@ import importlib
 from typing import Any
 
 #: Other people's benches, imported lazily: absent modules are skipped, broken ones raise.
-EXTERNAL_BENCHES = ("hil.bench_sim", "hil.bench_controller", "hil.bench_soak")
+EXTERNAL_BENCHES = ("hil.bench_sim", "hil.bench_controller", "hil.bench_soak", "hil.bench_hop")
 
 
 def register(subparsers: Any) -> None:

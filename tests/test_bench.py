@@ -114,3 +114,15 @@ def test_bench_bus_writes_the_report(tmp_path: Path) -> None:
     assert case["trials"] and all("sustained" in t for t in case["trials"])
     assert 0.0 <= case["achieved_over_limit"] <= 1.0
     assert case["io_schedule"] == "overlapped" and set(case["schedules"]) == {"overlapped"}
+
+
+def test_bench_hop_measures_the_hub_beside_a_raw_socket(tmp_path: Path) -> None:
+    out = tmp_path / "hop.json"
+    assert main(["bench", "hop", "--count", "40", "--work-dir", str(tmp_path / "w"), "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["count"] == 40 and rep["wire_us_per_frame"] == pytest.approx(111.0)  # 8-byte frame at 1 Mbit/s
+    raw, hub = rep["raw_round_trip_us"], rep["hub_round_trip_us"]
+    assert 0 < raw["p50"] <= raw["p99"] <= raw["max"]
+    # a frame through the bit-timed hub cannot beat its wire time, there and back
+    assert hub["p50"] >= 2 * rep["wire_us_per_frame"]
+    assert rep["ratio_p50_to_raw"] == pytest.approx(rep["hub_round_trip_beyond_wire_us"]["p50"] / raw["p50"])
