@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.base import ControlState, Measurement, Reference
-from controller.errors import ParameterError
 from controller.model import RobotModel
-from controller.params import IntegralMode, Switching, VectorLike, check_dt, choice, clip, positive_scalar, vector
+from controller.params import (IntegralMode, Switching, VectorLike, check_dt, choice, clip, positive_scalar,
+                               resolve_ismc_gains, vector)
 from controller.sliding import BoundController, sliding_terms, sliding_torque
 
 # Field name -> public parameter name (override key).
@@ -48,18 +48,8 @@ class ISMCParams:
 
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen init)
-        put("lam", vector("lambda", self.lam, gt=0.0))
-        put("K0", vector("K0", self.K0, gt=0.0))
-        put("delta", vector("delta", self.delta, gt=0.0))
-        put("K_max", vector("K_max", self.K_max, gt=0.0))
-        if not np.all(self.K_max > self.K0):
-            raise ParameterError(f"K_max must be > K0, got K_max={self.K_max.tolist()}, K0={self.K0.tolist()}")
-        put("psi", self.lam * self.delta if self.psi is None else vector("psi", self.psi, gt=0.0))
+        resolve_ismc_gains(self)
         put("phi", None if self.phi is None else vector("phi", self.phi, gt=0.0))
-        put("I_min", vector("I_min", self.I_min))
-        put("I_max", np.log(self.K_max) if self.I_max is None else vector("I_max", self.I_max))
-        if not np.all(self.I_max > self.I_min):
-            raise ParameterError(f"I_max must be > I_min, got I_max={self.I_max.tolist()}, I_min={self.I_min.tolist()}")
         put("integral_mode", choice("integral_mode", self.integral_mode, IntegralMode))
         put("window_s", positive_scalar("window_s", self.window_s))
         put("switching", choice("switching", self.switching, Switching))

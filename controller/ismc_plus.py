@@ -41,7 +41,7 @@ from controller.base import ControlState, Measurement, Reference
 from controller.errors import ParameterError
 from controller.ismc import adaptive_gain
 from controller.model import RobotModel
-from controller.params import VectorLike, broadcast, check_dt, positive_scalar, vector
+from controller.params import VectorLike, broadcast, check_dt, positive_scalar, resolve_ismc_gains, vector
 from controller.sliding import sliding_terms
 
 ISMC_PLUS_KEYS = {
@@ -70,17 +70,7 @@ class ISMCPlusParams:
 
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen init)
-        put("lam", vector("lambda", self.lam, gt=0.0))
-        put("K0", vector("K0", self.K0, gt=0.0))
-        put("delta", vector("delta", self.delta, gt=0.0))
-        put("K_max", vector("K_max", self.K_max, gt=0.0))
-        if not np.all(self.K_max > self.K0):
-            raise ParameterError(f"K_max must be > K0, got K_max={self.K_max.tolist()}, K0={self.K0.tolist()}")
-        put("psi", self.lam * self.delta if self.psi is None else vector("psi", self.psi, gt=0.0))
-        put("I_min", vector("I_min", self.I_min))
-        put("I_max", np.log(self.K_max) if self.I_max is None else vector("I_max", self.I_max))
-        if not np.all(self.I_max > self.I_min):
-            raise ParameterError(f"I_max must be > I_min, got I_max={self.I_max.tolist()}, I_min={self.I_min.tolist()}")
+        resolve_ismc_gains(self)
         put("omega_s", None if self.omega_s is None else vector("omega_s", self.omega_s, gt=0.0))
         put("omega_i", vector("omega_i", self.omega_i, ge=0.0))
         put("z_max", vector("z_max", self.z_max, ge=0.0))

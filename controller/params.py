@@ -53,6 +53,25 @@ def vector(key: str, value: VectorLike, *, gt: float | None = None, ge: float | 
     return arr
 
 
+def resolve_ismc_gains(params: Any) -> None:
+    """The checks and defaults ISMC and its successors share, written onto a frozen params
+    dataclass: lambda, K0, delta, K_max > K0, psi = lambda·delta, I_min < I_max = ln K_max."""
+    def put(name: str, value: Any) -> None:
+        object.__setattr__(params, name, value)
+
+    put("lam", vector("lambda", params.lam, gt=0.0))
+    put("K0", vector("K0", params.K0, gt=0.0))
+    put("delta", vector("delta", params.delta, gt=0.0))
+    put("K_max", vector("K_max", params.K_max, gt=0.0))
+    if not np.all(params.K_max > params.K0):
+        raise ParameterError(f"K_max must be > K0, got K_max={params.K_max.tolist()}, K0={params.K0.tolist()}")
+    put("psi", params.lam * params.delta if params.psi is None else vector("psi", params.psi, gt=0.0))
+    put("I_min", vector("I_min", params.I_min))
+    put("I_max", np.log(params.K_max) if params.I_max is None else vector("I_max", params.I_max))
+    if not np.all(params.I_max > params.I_min):
+        raise ParameterError(f"I_max must be > I_min, got I_max={params.I_max.tolist()}, I_min={params.I_min.tolist()}")
+
+
 def positive_scalar(key: str, value: float) -> float:
     """A finite float > 0."""
     try:

@@ -13,7 +13,6 @@ import platform
 import shutil
 import subprocess
 import tempfile
-import threading
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path

@@ -15,7 +15,6 @@ step / those three calls is the Python overhead of the law itself.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import time
@@ -29,6 +28,7 @@ import pinocchio as pin
 from controller.base import Measurement, Reference
 from controller.model import RobotModel
 from controller.registry import CONTROLLERS, make_controller
+from hil.bench_common import write_json
 from hil.scenario import load_scenario
 
 DOFS = (3, 6, 7)
@@ -133,8 +133,7 @@ def _cmd(args: argparse.Namespace) -> int:
     names = tuple(x.strip() for x in args.controllers.split(",")) if args.controllers else tuple(CONTROLLERS)
     rep = bench_controller(names, args.calls, args.repeat)
     print_report(rep)
-    if args.json:
-        Path(args.json).write_text(json.dumps(rep, indent=1))
+    write_json(args.json, rep)
     return 0
 
 

@@ -14,16 +14,15 @@ sub-step, RK4 start then Adams–Bashforth: 19 calls; accuracy in tests/test_arm
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from controller.base import Measurement
+from hil.bench_common import write_json
 from hil.plant_main import build_plant, scenario_reference
 from hil.scenario import load_scenario
 from hil.sim import SimOptions, build_controller, controller_overrides, run_sim
@@ -97,8 +96,7 @@ def _cmd(args: argparse.Namespace) -> int:
     integrators = tuple(x.strip() for x in args.integrators.split(",") if x.strip())
     rep = bench_sim(scenarios, args.controller, args.duration, args.repeat, integrators)
     print_report(rep)
-    if args.json:
-        Path(args.json).write_text(json.dumps(rep, indent=1))
+    write_json(args.json, rep)
     return 0
 
 

@@ -173,7 +173,6 @@ class ControlLoop:
         self.pacer.start()
         k = 0  # schedule slot: deadline k is base + k * period
         seq = 0  # cycles actually run (contiguous in the recording)
-        prev_k = -1
         last_step_k = -1  # slot of the controller's last step
         self._tau_held = np.zeros(self.n)  # held while feedback is missing (zero before any step)
         missing_before = 0
@@ -287,7 +286,6 @@ class ControlLoop:
             res.io.add(io_ns)
             res.missing_frames += missing
             res.missed_deadlines += int(overrun or late > period_ns)
-            prev_k = k
             k += 1
             seq += 1
             if k >= next_status:
