@@ -65,9 +65,10 @@ class ControllerConfig:
     rate_hz: float = 1000.0
     params: dict[str, Any] = field(default_factory=dict)
     #: "sequential": read feedback, compute, send (one period from sample to actuation);
-    #: "overlapped": the command computed in a cycle goes out in the next one, right after that
-    #: cycle's feedback is in (CiA 402: the TPDOs answering its SYNC; MIT: the replies to the
-    #: last commands), so the compute overlaps the wire, at one period more of delay
+    #: "overlapped": the compute overlaps the wire, at one period more of delay. CiA 402: SYNC
+    #: opens the cycle, the TPDOs read are the previous SYNC's, the RPDOs go out after the
+    #: compute (latched until the next SYNC); MIT: the command computed in a cycle goes out in
+    #: the next one, right after that cycle's replies are in (hil.buses.command_lag)
     io_schedule: str = "sequential"
     #: share of the period the loop waits for feedback, from the cycle's start (realtime)
     collect_window: float = 0.9
@@ -254,8 +255,37 @@ def _joint(t: Table, bus_names: set[str]) -> JointConfig:
         heartbeat_consumer_ms=t.integer("heartbeat_consumer_ms", 0, lo=0, hi=65535),
         abort_connection_option=t.integer("abort_connection_option", 1, lo=0, hi=3),
     )
+    if protocol == "mit":
+        _check_mit_ranges(t, cfg)
     t.finish()
     return cfg
+
+
+def _check_mit_ranges(t: Table, j: JointConfig) -> None:
+    """An MIT motor reports position and velocity clamped to its model's range (at the motor
+    output, through gear_ratio at the joint): a joint limit outside that range could never be
+    seen crossed, since the reading stops at the range's end while the joint moves on. The
+    limits must lie strictly inside it, and the torque limit within what the motor can command."""
+    from drivers.mit.models import UnknownMotorModelError, model
+
+    try:
+        r = model(j.motor_model).ranges
+    except UnknownMotorModelError as err:
+        raise t.error("motor_model", str(err)) from err
+    g = j.gear_ratio
+    p_lo, p_hi = r.p_min / g, r.p_max / g
+    if not p_lo < j.position_min < j.position_max < p_hi:
+        raise t.error("position_limits", f"[{j.position_min:g}, {j.position_max:g}] rad must lie strictly inside the "
+                      f"joint range a {j.motor_model} reports through gear_ratio {g:g}: ({p_lo:.4g}, {p_hi:.4g}) rad "
+                      f"(motor {r.p_min:g}..{r.p_max:g} rad); beyond it the reading is clamped")
+    v_max = min(-r.v_min, r.v_max) / g
+    if not j.velocity_limit < v_max:
+        raise t.error("velocity_limit", f"{j.velocity_limit:g} rad/s must be below the {v_max:.4g} rad/s a "
+                      f"{j.motor_model} reports through gear_ratio {g:g}; beyond it the reading is clamped")
+    t_max = min(-r.t_min, r.t_max) * g
+    if j.torque_limit > t_max:
+        raise t.error("torque_limit", f"{j.torque_limit:g} N·m is more than a {j.motor_model} can command through "
+                      f"gear_ratio {g:g}: {t_max:.4g} N·m")
 
 
 def _endpoints(t: Table, key: str, default: list[str]) -> list[str]:
