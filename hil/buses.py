@@ -95,17 +95,30 @@ def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any, *, io_sch
     """The host side (drivers.base.CyclicBus) of one bus group.
 
     CiA 402 under the sequential schedule runs pipelined (SYNC right after the commands, its
-    TPDOs read at the next cycle's start); under the overlapped one the SYNC opens the cycle.
+    TPDOs read at the next cycle's start); under the overlapped one the SYNC opens the cycle
+    and the TPDOs read are the previous SYNC's (sync_ahead).
     """
     if group.protocol == "cia402":
         from drivers.cia402.drive import Cia402Bus
 
         return Cia402Bus(bus, cia402_joints(group), name=group.bus.name, frame_sink=frame_sink,
-                         pipelined=io_schedule == "sequential")
+                         pipelined=io_schedule == "sequential", sync_ahead=io_schedule == "overlapped")
     from drivers.mit.drive import MitBus
 
     return MitBus(bus, mit_motors(group), name=group.bus.name, frame_sink=frame_sink, fd=group.bus.fd,
                   reply_flavour=mit_flavour(group))
+
+
+def command_lag(protocol: str, io_schedule: str) -> int:
+    """How many cycles after its compute a command's frames go out on a bus of this protocol.
+
+    1 for MIT under the overlapped schedule: the previous cycle's command goes out as soon as
+    this cycle's replies are in, and the compute follows. 0 otherwise: CiA 402 overlaps the other
+    way round (the feedback is the previous SYNC's; the commands go out after the compute and are
+    latched until the next SYNC). Either way overlapped is one period more from sample to
+    actuation than sequential.
+    """
+    return 1 if io_schedule == "overlapped" and protocol == "mit" else 0
 
 
 def device_group(group: BusGroup, bus: can.BusABC, *, lockstep: bool) -> Any:

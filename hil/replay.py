@@ -15,8 +15,9 @@ What is replayed, per cycle k (mirroring hil.runtime.ControlLoop.run):
    count and limits the torque; a stop zeroes tau_cmd as in the loop.
 4. tau_ctrl and tau_cmd are compared with the record as float64 bit patterns (two NaNs count
    as equal: JSON carries no NaN payload), and the first command frame per joint of the cycle
-   (RPDO1 / MIT command) must equal the bytes re-encoded from the recorded tau_cmd (under the
-   overlapped I/O schedule: the previous cycle's tau_cmd, zero in cycle 0).
+   (RPDO1 / MIT command) must equal the bytes re-encoded from the recorded tau_cmd (MIT under
+   the overlapped I/O schedule: the previous cycle's tau_cmd, zero in cycle 0; CiA 402 under it
+   sends after the compute, and its feedback is the previous SYNC's, read like any other).
 
 A drive fault or bus-off stop is decided from drive status, not from q/dq: a cycle recorded
 with the stopping flag that the replayed supervisor did not stop on is replayed as stopped.
@@ -240,7 +241,7 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     :raises RecordingError: the file is not a readable hil recording.
     """
     from controller.registry import params_dict
-    from hil.buses import group_joints
+    from hil.buses import command_lag, group_joints
     from hil.pacing import make_pacer
     from hil.readback import read_recording
     from hil.service import make_supervisor
@@ -278,13 +279,14 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     supervisor = make_supervisor(cfg, injected)
     swaps = _gain_changes(rec.events)  # cycle stamp -> the parameters a remote gain change put in force
     clock = meta.get("clock", "lockstep")
-    # overlapped: the command frames of a cycle carry the previous cycle's torque
-    overlapped = meta.get("io_schedule", "sequential") == "overlapped"
+    # overlapped MIT: the command frames of a cycle carry the previous cycle's torque
+    schedule = meta.get("io_schedule", "sequential")
     dt = make_pacer(clock, 1.0 / rate).period_ns / 1e9  # the loop's dt, exactly
 
     n = len(cfg.joints)
-    sent = np.zeros(n) if overlapped else None  # overlapped: what this cycle's command frames carry
     groups = group_joints(cfg)
+    lagged = {g.bus_index for g in groups if command_lag(g.protocol, schedule)}
+    sent = np.zeros(n) if lagged else None  # a lagged bus's command frames carry the previous cycle's torque
     sides = [(g.bus_index, np.array(g.indices), _Cia402Side(g) if g.protocol == "cia402" else _MitSide(g))
              for g in groups]
     by_bus = {bus: (ix, side) for bus, ix, side in sides}
@@ -373,8 +375,8 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
             tau_cmd[:] = 0.0
         diverged |= _compare(result, k, names, "tau_ctrl", row["tau_ctrl"], np.asarray(tau_ctrl, dtype=float))
         diverged |= _compare(result, k, names, "tau_cmd", row["tau_cmd"], tau_cmd)
-        on_wire = row["tau_cmd"] if sent is None else sent
         for bus, ix, side in sides:
+            on_wire = sent if bus in lagged else row["tau_cmd"]
             for local, i in enumerate(ix):
                 expected = side.encode(local, float(on_wire[i]))
                 got = commands.get(int(i))

@@ -70,7 +70,7 @@ class ControlLoop:
                  supervisor: Supervisor, pacer: Pacer, sink: Any, frames: FrameBuffer, n_joints: int,
                  collect_timeout_s: float, lockstep: bool,
                  progress: Callable[[int, int], None] | None = None, soft_start_s: float = 0.0,
-                 remote: Any = None, overlapped: bool = False, collect_window: float = COLLECT_WINDOW) -> None:
+                 remote: Any = None, command_lag: Sequence[int] = (), collect_window: float = COLLECT_WINDOW) -> None:
         self.buses = list(buses)
         self.map = joint_map
         self.controller = controller
@@ -86,9 +86,14 @@ class ControlLoop:
         self.soft_start_s = soft_start_s
         self._emcy_seen = 0
         self.remote = remote  # hil.remote.RemoteControl: authenticated commands, applied between cycles
-        # overlapped: the command computed in a cycle is sent in the next one, right after that
-        # cycle's feedback is in, so the compute overlaps the wire (one period more of delay)
-        self.overlapped = overlapped
+        # per bus (hil.buses.command_lag): 1 = the command computed in a cycle is sent in the
+        # next one, right after that cycle's feedback is in, so the compute overlaps the wire
+        # (MIT, overlapped schedule); 0 = sent right after the compute
+        lags = tuple(command_lag) or (0,) * len(self.buses)
+        if len(lags) != len(self.buses) or not set(lags) <= {0, 1}:
+            raise ValueError(f"command_lag: one 0 or 1 per bus ({len(self.buses)}), got {lags}")
+        self._ahead = tuple(i for i, lag in enumerate(lags) if lag)  # sent before the compute
+        self._after = tuple(i for i, lag in enumerate(lags) if not lag)  # sent after it
         self.collect_window = collect_window
         self.q_start: np.ndarray | None = None
         self.stop_requested = False
@@ -156,9 +161,10 @@ class ControlLoop:
                     "node_id": st.node_id, "lifecycle": st.lifecycle.name, "state": st.state,
                     "fault": st.fault, "fault_text": st.fault_text, "error_code": st.last_error_code}, stamp)
 
-    def _send(self, tau: np.ndarray) -> None:
-        for bus, (_, _, _, ix) in zip(self.buses, self._parts):
-            bus.send_torques(tau[ix])
+    def _send(self, tau: np.ndarray, which: tuple[int, ...]) -> None:
+        buses, parts = self.buses, self._parts
+        for i in which:
+            buses[i].send_torques(tau[parts[i][3]])
 
     def run(self, n_cycles: int | None) -> LoopResult:
         """Run until n_cycles (None: until stopped), a stop request or a supervisor stop."""
@@ -213,8 +219,8 @@ class ControlLoop:
             for bus in self.buses:
                 missing += bus.collect(io_deadline)
             missing_before = missing
-            if self.overlapped:  # the previous cycle's command, as soon as this cycle's feedback is in
-                self._send(self.tau_cmd)
+            if self._ahead:  # the previous cycle's command, as soon as this cycle's feedback is in
+                self._send(self.tau_cmd, self._ahead)
             self._gather()
             self._check_drives(k)
             t_c0 = time.monotonic_ns()
@@ -246,11 +252,11 @@ class ControlLoop:
             if reason is not StopReason.NONE or self.supervisor.reason is not StopReason.NONE:
                 self.tau_cmd[:] = 0.0
                 flags |= FLAG_STOPPING
-                if self.overlapped:  # the zero command goes out now, not at the next cycle's start
-                    self._send(self.tau_cmd)
+                if self._ahead:  # the zero command goes out now, not at the next cycle's start
+                    self._send(self.tau_cmd, self._ahead)
             t_c1 = time.monotonic_ns()
-            if not self.overlapped:
-                self._send(self.tau_cmd)
+            if self._after:
+                self._send(self.tau_cmd, self._after)
             t_end = time.monotonic_ns()
             compute_ns = t_c1 - t_c0
             io_ns = (t_c0 - t_io0) + (t_end - t_c1)

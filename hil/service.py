@@ -17,7 +17,7 @@ from controller.model import RobotModel
 from controller.registry import make_controller, params_dict
 from drivers.errors import DriveError
 from hil import keys
-from hil.buses import BusOpenError, close_all, group_joints, host_cyclic_bus, open_bus
+from hil.buses import BusOpenError, close_all, command_lag, group_joints, host_cyclic_bus, open_bus
 from hil.config import HilConfig
 from hil.errors import HilError, StartFailed
 from hil.pacing import make_pacer, prepare_realtime
@@ -180,7 +180,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                            sink=sink, frames=frames, n_joints=len(cfg.joints),
                            collect_timeout_s=LOCKSTEP_COLLECT_TIMEOUT_S, lockstep=opts.clock == "lockstep",
                            progress=opts.progress, soft_start_s=cfg.safety.soft_start_s, remote=remote,
-                           overlapped=cfg.controller.io_schedule == "overlapped",
+                           command_lag=tuple(command_lag(g.protocol, cfg.controller.io_schedule) for g in groups),
                            collect_window=cfg.controller.collect_window)
         try:
             for c in cyclic:

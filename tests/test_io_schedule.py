@@ -1,11 +1,12 @@
 """The loop's I/O schedules end to end (real hub, plant and controller processes, lockstep):
 which cycle's command each frame on the wire carries, and in which order the frames go out.
 
-sequential: the command computed in cycle k goes out in cycle k. overlapped: it goes out in
-cycle k + 1, right after that cycle's feedback is read (CiA 402: the TPDOs answering its SYNC;
-MIT: the replies), so the compute overlaps the wire. The recorded frames are decoded with the drivers' own codecs
-and matched against the recorded tau_cmd, shifted by 0 and by 1 cycle: only the right shift
-explains the wire, code for code.
+sequential: the command computed in cycle k goes out in cycle k. overlapped, MIT: it goes out
+in cycle k + 1, right after that cycle's replies are read; overlapped, CiA 402: it goes out in
+cycle k after the compute, but the feedback it was computed from answers the SYNC of cycle
+k - 1 (SYNC opens each cycle). Either way the compute overlaps the wire. The recorded frames are
+decoded with the drivers' own codecs and matched against the recorded tau_cmd, shifted by 0 and
+by 1 cycle: only the right shift explains the wire, code for code.
 """
 from __future__ import annotations
 
@@ -66,7 +67,7 @@ def tx_order(rec, cycle: int) -> list[int | str]:
     return [int(c) if t else "rx" for c, t in zip(f["can_id"], f["tx"]) if t or not 0x281 <= int(c) <= 0x2FF]
 
 
-@pytest.mark.parametrize("schedule,shift", [("sequential", 0), ("overlapped", 1)])
+@pytest.mark.parametrize("schedule,shift", [("sequential", 0), ("overlapped", 0)])
 def test_cia402_commands_go_out_in_the_cycle_the_schedule_says(tmp_path: Path, schedule: str, shift: int) -> None:
     result, rec = run_demo(tmp_path, CONFIGS / "arm3dof.toml", schedule)
     assert result["loop"]["missing_frames"] == 0
@@ -79,8 +80,8 @@ def test_cia402_commands_go_out_in_the_cycle_the_schedule_says(tmp_path: Path, s
     assert right > 0.99 and wrong < 0.5, (right, wrong)
     assert replay(result["recording"]).identical  # the replay knows which cycle each frame carries
     order = tx_order(rec, 500)
-    if schedule == "overlapped":  # SYNC opens the cycle, its TPDOs are read, then the RPDOs go out
-        assert order[0] == 0x80 and order[-3:] == list(RPDO1_IDS) and set(order[1:-3]) == {"rx"}, order
+    if schedule == "overlapped":  # SYNC opens the cycle (the last SYNC's TPDOs before or after it), then the RPDOs
+        assert order.count(0x80) == 1 and order.count("rx") == 3 and order[-3:] == list(RPDO1_IDS), order
     else:  # pipelined: last cycle's TPDOs are read first, the RPDOs and SYNC close the cycle
         assert order[-4:] == [*RPDO1_IDS, 0x80], order
 

@@ -121,6 +121,7 @@ class Cia402Bus:
         heartbeat_ms: int = 100,
         master_node_id: int = 127,
         pipelined: bool = False,
+        sync_ahead: bool = False,
     ) -> None:
         self._joints = tuple(joints)
         check_joints(self._joints)
@@ -146,6 +147,14 @@ class Cia402Bus:
         # the torque is applied one period sooner: the same sample-to-actuation delay, without
         # waiting ≥ 400 µs of wire time inside every cycle)
         self._pipelined = pipelined
+        # sync_ahead (the overlapped I/O schedule): SYNC opens every cycle, and the feedback read
+        # is the answer to the previous cycle's SYNC, which travelled during the last period; the
+        # commands go out after the compute and are latched until the next SYNC. The wire then
+        # carries SYNC, TPDOs and RPDOs back to back while the host computes, at one period more
+        # from sample to actuation.
+        if pipelined and sync_ahead:
+            raise ConfigurationError(f"bus {name}: pipelined and sync_ahead are exclusive")
+        self._sync_ahead = sync_ahead
         self._master_id = master_node_id
         self._eds = str(Path(eds_path) if eds_path is not None else DEFAULT_EDS_PATH)
         self._network = _HostNetwork(self)
@@ -351,7 +360,7 @@ class Cia402Bus:
             status.lifecycle = DriveLifecycle.ACTIVE
             status.fault, status.fault_text = False, ""
         self._active = True
-        if self._pipelined:
+        if self._pipelined or self._sync_ahead:
             self._sync()  # the first cycle reads the answers to this one
 
     def _configure(self, i: int) -> None:
@@ -461,25 +470,42 @@ class Cia402Bus:
     # --- cyclic ------------------------------------------------------------------------
 
     def begin_cycle(self) -> None:
-        """Send SYNC (pipelined: it went out with the last commands); late frames are taken first."""
+        """Send SYNC (pipelined: it went out with the last commands); late frames are taken first.
+
+        sync_ahead: the answers to the last SYNC that are in are this cycle's feedback; then SYNC.
+        """
         if self._pipelined:
+            self._maybe_heartbeat()
+            return
+        if self._sync_ahead:
+            self._reset_fresh()
+            while (msg := self._bus.recv(0.0)) is not None:
+                self._on_frame(msg, cyclic=True)
+            self._send(codec.Broadcast.SYNC, b"")
             self._maybe_heartbeat()
             return
         self._sync()
         self._maybe_heartbeat()
 
-    def _sync(self) -> None:
-        """Take what is still queued (as late), then SYNC: the TPDOs after it are this cycle's."""
-        while (msg := self._bus.recv(0.0)) is not None:
-            self._on_frame(msg, cyclic=False)
+    def _reset_fresh(self) -> None:
         fresh = self._fresh
         for i in range(len(fresh)):
             fresh[i] = False
         self._missing = len(fresh)
+
+    def _sync(self) -> None:
+        """Take what is still queued (as late), then SYNC: the TPDOs after it are this cycle's."""
+        while (msg := self._bus.recv(0.0)) is not None:
+            self._on_frame(msg, cyclic=False)
+        self._reset_fresh()
         self._send(codec.Broadcast.SYNC, b"")
 
     def collect(self, deadline: float) -> int:
-        """Receive until every joint's TPDO1 of this cycle arrived or the deadline; count missing."""
+        """Receive until every joint's TPDO1 of this cycle arrived or the deadline; count missing.
+
+        sync_ahead: a joint whose answer to the previous SYNC was lost may take its answer to
+        this cycle's SYNC here (newer); its next cycle then waits for the one after.
+        """
         bus = self._bus
         while self._missing:
             remaining = deadline - time.monotonic()
