@@ -1,5 +1,6 @@
 """Fidelity: the HIL demo in lockstep over CAN gives the metrics of `hil sim` for the same
-scenario, once the one-period delay and the drives' resolutions are modelled in the sim.
+scenario, once the delay (one period sequential, two overlapped) and the drives' resolutions are
+modelled in the sim.
 
 Tolerance measured and documented in docs/controllers.md ("Fidelity").
 """
@@ -39,8 +40,9 @@ def test_lockstep_hil_matches_offline_sim(tmp_path: Path) -> None:
     j = cfg.joints[0]
     count = 2 * math.pi / (j.counts_per_rev * j.gear_ratio)  # one encoder count at the joint [rad]
     torque_step = j.rated_torque * j.gear_ratio / 1000.0  # one per mille of rated torque [N·m]
+    delay = 2 if cfg.controller.io_schedule == "overlapped" else 1  # sample to actuation, in periods
     sim = run_sim(cfg.scenario, cfg.controller.name, cfg.controller.params,
-                  SimOptions(duration_s=DURATION_S, delay_periods=1, q_quantum=count, dq_quantum=count,
+                  SimOptions(duration_s=DURATION_S, delay_periods=delay, q_quantum=count, dq_quantum=count,
                              tau_quantum=torque_step, torque_limit=[x.torque_limit for x in cfg.joints]),
                   metrics=False)
     ref = compute_metrics(sim.t, sim.e, sim.tau, sim.k, steady_after_s=STEADY_AFTER_S)
