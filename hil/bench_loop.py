@@ -18,8 +18,8 @@ from typing import Any
 from hil.bench_common import (CYCLICTEST_INSTALL_HINT, Cyclictest, config_variant, loop_numbers, machine_info,
                               ratio, run_hil, write_json)
 
-#: MIT by default: on the bit-timed hub CiA 402 at 1 kHz currently loses feedback (docs/performance.md)
-DEFAULT_CONFIG = str(Path(__file__).resolve().parent.parent / "configs" / "arm3dof_mit.toml")
+#: the demo's config: CiA 402 at 1 kHz under the overlapped schedule (docs/performance.md)
+DEFAULT_CONFIG = str(Path(__file__).resolve().parent.parent / "configs" / "arm3dof.toml")
 DEFAULT_PRIORITY = 80
 #: cyclictest starts after this many reported cycles (the loop is then in steady state)
 START_AFTER_CYCLES = 100
@@ -187,7 +187,7 @@ def print_loop_report(rep: dict[str, Any], log=print) -> None:
 
 def register_loop(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("loop", help="full HIL wake lateness, misses, compute/IO, vs cyclictest in the same run")
-    p.add_argument("--config", default=DEFAULT_CONFIG, help="service config (default: configs/arm3dof_mit.toml)")
+    p.add_argument("--config", default=DEFAULT_CONFIG, help="service config (default: configs/arm3dof.toml, the demo's)")
     p.add_argument("--duration", type=float, default=15.0, help="seconds per run (default %(default)s)")
     p.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (default %(default)s)")
     p.add_argument("--repeat", type=int, default=2, help="runs per configuration (default %(default)s)")

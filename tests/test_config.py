@@ -45,7 +45,7 @@ def test_shipped_config_loads() -> None:
     ("decimation = 10", "decimation = 0", "telemetry.decimation", ">= 1"),
     ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["localhost"]', "telemetry.listen", "not a Zenoh endpoint"),
     ('name = "arm3dof"', 'name = "arm 3dof"', "robot.name", "Zenoh key chunk"),
-    ("rate_hz = 1000.0", 'rate_hz = 1000.0\nio_schedule = "pipelined"', "controller.io_schedule", "sequential, overlapped"),
+    ('io_schedule = "overlapped"', 'io_schedule = "pipelined"', "controller.io_schedule", "sequential, overlapped"),
     ("rate_hz = 1000.0", "rate_hz = 1000.0\ncollect_window = 1.5", "controller.collect_window", "<= 1.0"),
 ])
 def test_bad_field_is_named(tmp_path: Path, old: str, new: str, field: str, words: str) -> None:
@@ -113,7 +113,32 @@ def test_drive_watchdogs_come_from_the_config(tmp_path: Path) -> None:
 
 
 def test_io_schedule_defaults_and_its_own_collect_window(tmp_path: Path) -> None:
-    assert load_config(CONFIGS / "arm3dof.toml").controller.io_schedule == "sequential"
-    assert load_config(CONFIGS / "arm3dof.toml").controller.collect_window == 0.9
-    cfg = load_config(write(tmp_path, BASE.replace("rate_hz = 1000.0", 'rate_hz = 1000.0\nio_schedule = "overlapped"', 1)))
-    assert (cfg.controller.io_schedule, cfg.controller.collect_window) == ("overlapped", 0.8)
+    demo = load_config(CONFIGS / "arm3dof.toml").controller  # the demo's config picks overlapped
+    assert (demo.io_schedule, demo.collect_window) == ("overlapped", 0.8)
+    cfg = load_config(write(tmp_path, BASE.replace('io_schedule = "overlapped"', "", 1)))
+    assert (cfg.controller.io_schedule, cfg.controller.collect_window) == ("sequential", 0.9)  # the default
+
+
+MIT_BASE = (CONFIGS / "arm3dof_mit.toml").read_text()
+
+
+@pytest.mark.parametrize("old,new,field,words", [
+    # AK80-9: ±12.5 rad, ±50 rad/s, ±18 N·m at the motor output; through gear_ratio 4 at the joint
+    ("position_limits = [-3.0, 3.0]", "position_limits = [-3.2, 3.0]", "joint[0].position_limits", "(-3.125, 3.125)"),
+    ("velocity_limit = 10.0", "velocity_limit = 12.5", "joint[0].velocity_limit", "below the 12.5 rad/s"),
+    ("torque_limit = 40.0", "torque_limit = 80.0", "joint[0].torque_limit", "72 N·m"),
+    ('motor_model = "AK80-9"', 'motor_model = "AK99-1"', "joint[0].motor_model", "unknown MIT motor model 'AK99-1'"),
+])
+def test_mit_limits_must_lie_inside_the_motors_reply_range(tmp_path: Path, old: str, new: str, field: str,
+                                                          words: str) -> None:
+    """A reading clamped at the end of the MIT range would hide a joint that went beyond it."""
+    assert old in MIT_BASE, old
+    path = write(tmp_path, MIT_BASE.replace(old, new, 1))
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert f": {field}: " in str(info.value) and words in str(info.value), str(info.value)
+
+
+def test_shipped_mit_configs_fit_their_motors() -> None:
+    for name in ("arm3dof_mit.toml", "arm3dof_mit_fd.toml"):
+        assert all(j.protocol == "mit" for j in load_config(CONFIGS / name).joints)
