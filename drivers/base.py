@@ -82,7 +82,11 @@ class CyclicBus(Protocol):
     counters: BusCounters
 
     def start(self, timeout: float = 5.0) -> None:
-        """Configure and enable every drive; raises DriveError naming the node on failure."""
+        """Configure and enable every drive; raises DriveError naming the node on failure.
+
+        A bus may also offer ``configure(timeout)`` (the slow part, drives left disabled): the
+        host then configures every bus before it starts any (hil.service).
+        """
 
     def begin_cycle(self) -> None:
         """Start a cycle (CiA 402: send SYNC; MIT: nothing)."""

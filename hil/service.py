@@ -183,6 +183,12 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                            command_lag=tuple(command_lag(g.protocol, cfg.controller.io_schedule) for g in groups),
                            collect_window=cfg.controller.collect_window)
         try:
+            # every bus configured before any drive is enabled: an enabled joint at zero torque
+            # sags while it waits, and configuring a bus (SDO) takes far longer than enabling it
+            for c in cyclic:
+                configure = getattr(c, "configure", None)
+                if configure is not None:
+                    configure()
             for c in cyclic:
                 c.start()
         except DriveError as err:

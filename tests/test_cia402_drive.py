@@ -17,7 +17,7 @@ from drivers.cia402 import DEFAULT_EDS_PATH, Cia402Bus, Cia402Joint
 from drivers.cia402 import codec
 from drivers.cia402.codec import NmtCommand, NmtState
 from drivers.cia402.statemachine import State402, decode_state
-from drivers.errors import ConfigurationError, DriveTimeoutError
+from drivers.errors import ConfigurationError, DriveError, DriveTimeoutError
 from drivers.scaling import JointScaling
 from virtual_bus.cia402_device import Cia402DeviceGroup
 
@@ -288,6 +288,28 @@ def test_host_starts_enables_and_cycles_three_drives(buses) -> None:
     assert [s.lifecycle for s in bus.statuses()] == [DriveLifecycle.FINALIZED] * 3
     assert (0x080, True) in frames and (0x201, True) in frames and (0x181, False) in frames
     assert (0x581, False) in frames  # SDO responses recorded too
+
+
+def test_configure_leaves_the_drives_disabled_until_start(buses) -> None:
+    """configure() does the SDO set-up only: the drives stay pre-operational and switched off
+    (a host with several buses configures all of them before it enables any)."""
+    host, device = buses
+    joints = make_joints()
+    group = Cia402DeviceGroup(device, joints)
+    bus = Cia402Bus(host, joints, name="test")
+    with DeviceRunner(group, device, plant_formula) as runner:
+        bus.configure(timeout=3.0)
+        assert [s.lifecycle for s in bus.statuses()] == [DriveLifecycle.INACTIVE] * 3
+        with runner.cond:
+            assert all(group.nmt_state_of(i) == NmtState.PRE_OPERATIONAL for i in range(3))
+            assert all(group.state_of(i) != S.OPERATION_ENABLED for i in range(3))
+        with pytest.raises(DriveError, match="configure"):
+            bus.configure()
+        bus.start(timeout=3.0)
+        assert [s.state for s in bus.statuses()] == ["OPERATION ENABLED"] * 3
+        with pytest.raises(DriveError, match="twice"):
+            bus.start()
+        bus.stop()
 
 
 def test_host_reports_drive_fault_from_emcy_and_statusword(buses) -> None:

@@ -182,6 +182,7 @@ class Cia402Bus:
         self._next_heartbeat = 0.0
         self._active = False
         self._started = False
+        self._configured = False
         self._stopped = False
 
     # --- frames ------------------------------------------------------------------------
@@ -339,16 +340,35 @@ class Cia402Bus:
 
     # --- start-up ----------------------------------------------------------------------
 
-    def start(self, timeout: float = 5.0) -> None:
-        """Configure and enable every drive; raises DriveError naming the node on failure."""
+    def configure(self, timeout: float = 5.0) -> None:
+        """Configure every drive over SDO (device type, PDO mapping and its read-back), leaving
+        them pre-operational and disabled; raises DriveError naming the node on failure.
+
+        Why separate from start(): with several buses, the host configures all of them before
+        it enables any drive, so no enabled joint hangs at zero torque (and sags) while the
+        next bus is set up. start() configures first if this was not called.
+        """
         if self._started:
-            raise DriveError(f"bus {self.name}: start() called twice")
+            raise DriveError(f"bus {self.name}: configure() after configure() or start()")
         self._started = True
-        deadline = time.monotonic() + timeout
         try:
             for i in range(len(self._joints)):
                 self._configure(i)
                 self._status[i].lifecycle = DriveLifecycle.INACTIVE
+        except BaseException:
+            self.stop()
+            raise
+        self._configured = True
+
+    def start(self, timeout: float = 5.0) -> None:
+        """Configure (unless configure() did) and enable every drive; raises DriveError naming
+        the node on failure."""
+        if self._active or self._stopped or (self._started and not self._configured):
+            raise DriveError(f"bus {self.name}: start() called twice")
+        deadline = time.monotonic() + timeout
+        if not self._configured:
+            self.configure(timeout)
+        try:
             for node in self._nodes:
                 node.nmt.send_command(NmtCommand.START)
             self._maybe_heartbeat()
