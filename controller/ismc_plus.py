@@ -33,6 +33,7 @@ K is the paper's eq. 15 with the same clamps (controller.ismc.adaptive_gain).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,15 +48,28 @@ from controller.sliding import sliding_terms
 ISMC_PLUS_KEYS = {
     "lam": "lambda", "K0": "K0", "delta": "delta", "psi": "psi", "K_max": "K_max", "I_min": "I_min",
     "I_max": "I_max", "omega_s": "omega_s", "omega_i": "omega_i", "z_max": "z_max",
+    "delay_periods": "delay_periods",
 }
 
-#: Default layer bandwidth as a share of the sampling rate: dt·ω_s = 0.4 (400 1/s at 1 kHz).
+#: Default layer bandwidth as a share of the sampling rate with a one-period delay: dt·ω_s = 0.4
+#: (400 1/s at 1 kHz); scaled by :func:`delay_margin` for longer delays.
 DEFAULT_OMEGA_S_DT = 0.4
+
+
+def delay_margin(delay_periods: int) -> float:
+    """Stability limit of the sampled layer with this delay, relative to a one-period delay.
+
+    Inside the layer x_{k+1} = x_k − a·x_{k−d} (a = dt·ω_s·λ(M⁻¹M̂), d the delay in periods)
+    is stable for a < 2 sin(π / (2(2d + 1))): 2 for d = 0, 1 for d = 1, 0.618 for d = 2 (the
+    overlapped I/O schedule), 0.445 for d = 3. The default ω_s keeps the margin it has at d = 1.
+    """
+    return 2.0 * math.sin(math.pi / (2 * (2 * delay_periods + 1)))
 
 
 @dataclass(frozen=True, eq=False)
 class ISMCPlusParams:
-    """ISMC's gain parameters plus ω_s [1/s] (None: 0.4/dt), ω_i [1/s] (0: no integral), z_max [N·m]."""
+    """ISMC's gain parameters plus ω_s [1/s] (None: 0.4/dt with a one-period delay, see
+    :func:`delay_margin`), ω_i [1/s] (0: no integral), z_max [N·m], and the loop's delay."""
 
     lam: VectorLike = 5.0
     K0: VectorLike = 5.0
@@ -67,9 +81,16 @@ class ISMCPlusParams:
     omega_s: VectorLike | None = None
     omega_i: VectorLike = 50.0
     z_max: VectorLike = 20.0
+    #: the loop's delay from sample to actuation [periods]: 1 sequential, 2 overlapped (hil.config
+    #: sets it from io_schedule); only the default ω_s depends on it
+    delay_periods: int = 1
 
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen init)
+        if isinstance(self.delay_periods, bool) or not isinstance(self.delay_periods, (int, float)) \
+                or self.delay_periods != int(self.delay_periods) or not 1 <= self.delay_periods <= 10:
+            raise ParameterError(f"delay_periods must be an integer 1..10, got {self.delay_periods!r}")
+        put("delay_periods", int(self.delay_periods))
         resolve_ismc_gains(self)
         put("omega_s", None if self.omega_s is None else vector("omega_s", self.omega_s, gt=0.0))
         put("omega_i", vector("omega_i", self.omega_i, ge=0.0))
@@ -93,7 +114,7 @@ class ISMCPlus:
         dt = positive_scalar("dt", dt)
         params = broadcast(params, model.n_joints, ISMC_PLUS_KEYS)
         if params.omega_s is None:
-            omega_s = np.full(model.n_joints, DEFAULT_OMEGA_S_DT / dt)
+            omega_s = np.full(model.n_joints, DEFAULT_OMEGA_S_DT * delay_margin(params.delay_periods) / dt)
             omega_s.setflags(write=False)
             params = dataclasses.replace(params, omega_s=omega_s)
         if not np.all(params.omega_s * dt < 1.0):

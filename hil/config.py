@@ -55,6 +55,9 @@ class JointConfig:
 
 
 IO_SCHEDULES = ("sequential", "overlapped")
+#: periods from sample to actuation under each schedule: a controller that takes
+#: ``delay_periods`` (ismc_plus, for its default bandwidth) gets it unless the file sets it
+LOOP_DELAY_PERIODS = {"sequential": 1, "overlapped": 2}
 #: overlapped leaves the rest of the period to the compute that follows the collect
 DEFAULT_COLLECT_WINDOW = {"sequential": 0.9, "overlapped": 0.8}
 
@@ -173,11 +176,15 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
     # the scenario's gains belong to the scenario's controller; another controller starts
     # from its own defaults (plus what this file says)
     inherited = scenario.controller_params if name == scenario.controller else {}
+    params = {**inherited, **ctrl_t.table("params").data}
+    schedule = ctrl_t.string("io_schedule", "sequential", choices=IO_SCHEDULES)
+    if "delay_periods" not in params and _takes(name, "delay_periods"):
+        params["delay_periods"] = LOOP_DELAY_PERIODS[schedule]
     controller = ControllerConfig(
         name=name,
         rate_hz=ctrl_t.number("rate_hz", scenario.rate_hz, lo=1.0, hi=20000.0),
-        params={**inherited, **ctrl_t.table("params").data},
-        io_schedule=(schedule := ctrl_t.string("io_schedule", "sequential", choices=IO_SCHEDULES)),
+        params=params,
+        io_schedule=schedule,
         collect_window=ctrl_t.number("collect_window", DEFAULT_COLLECT_WINDOW[schedule], lo=0.05, hi=1.0),
     )
     ctrl_t.finish()
@@ -286,6 +293,18 @@ def _check_mit_ranges(t: Table, j: JointConfig) -> None:
     if j.torque_limit > t_max:
         raise t.error("torque_limit", f"{j.torque_limit:g} N·m is more than a {j.motor_model} can command through "
                       f"gear_ratio {g:g}: {t_max:.4g} N·m")
+
+
+def _takes(controller: str, key: str) -> bool:
+    """Does the named controller take this parameter? (An unknown name is reported where the
+    controller is built, with the list of known ones.)"""
+    from controller.errors import ParameterError
+    from controller.registry import allowed_keys
+
+    try:
+        return key in allowed_keys(controller)
+    except ParameterError:
+        return False
 
 
 def _endpoints(t: Table, key: str, default: list[str]) -> list[str]:

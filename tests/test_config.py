@@ -142,3 +142,14 @@ def test_mit_limits_must_lie_inside_the_motors_reply_range(tmp_path: Path, old: 
 def test_shipped_mit_configs_fit_their_motors() -> None:
     for name in ("arm3dof_mit.toml", "arm3dof_mit_fd.toml"):
         assert all(j.protocol == "mit" for j in load_config(CONFIGS / name).joints)
+
+
+def test_the_loops_delay_reaches_a_controller_that_takes_it(tmp_path: Path) -> None:
+    """ismc_plus sizes its default bandwidth for the schedule's delay (1 period sequential, 2 overlapped)."""
+    assert load_config(CONFIGS / "arm3dof.toml").controller.params["delay_periods"] == 2
+    sequential = load_config(write(tmp_path, BASE.replace('io_schedule = "overlapped"', "", 1))).controller
+    assert sequential.params["delay_periods"] == 1
+    pinned = BASE.replace('io_schedule = "overlapped"', 'io_schedule = "overlapped"\nparams = { delay_periods = 3 }', 1)
+    assert load_config(write(tmp_path, pinned)).controller.params["delay_periods"] == 3  # the file wins
+    other = BASE.replace('io_schedule = "overlapped"', 'io_schedule = "overlapped"\nname = "ctpd"', 1)
+    assert "delay_periods" not in load_config(write(tmp_path, other)).controller.params

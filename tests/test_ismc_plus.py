@@ -119,3 +119,32 @@ def test_fast_step_is_the_reference_statement_bit_for_bit(model: RobotModel) -> 
         clamped |= bool(np.any(np.abs(fast.z) == 0.5))
         boosted |= bool(np.any(fast.k == 50.0))
     assert clamped and boosted  # the clamps were exercised, not only the linear regime
+
+
+@pytest.mark.parametrize("d", [1, 2, 3, 4])
+def test_delay_margin_is_the_stability_limit_of_the_delayed_layer(d: int) -> None:
+    """x_{k+1} = x_k - a x_{k-d} decays just below delay_margin(d) and grows just above it."""
+    from controller.ismc_plus import delay_margin
+
+    def peak_after(a: float, steps: int = 4000) -> float:
+        x = [1.0] * (d + 1)
+        for _ in range(steps):
+            x.append(x[-1] - a * x[-1 - d])
+        return max(abs(v) for v in x[-200:])
+
+    limit = delay_margin(d)
+    assert peak_after(0.97 * limit) < 1e-3 and peak_after(1.03 * limit) > 1e3
+
+
+def test_default_bandwidth_follows_the_loops_delay(model: RobotModel) -> None:
+    from controller.ismc_plus import DEFAULT_OMEGA_S_DT, delay_margin
+
+    one = make_controller("ismc_plus", model, 1e-3, {})
+    two = make_controller("ismc_plus", model, 1e-3, {"delay_periods": 2})
+    assert np.allclose(one.params.omega_s, DEFAULT_OMEGA_S_DT / 1e-3)
+    assert np.allclose(two.params.omega_s, DEFAULT_OMEGA_S_DT * delay_margin(2) / 1e-3)
+    given = make_controller("ismc_plus", model, 1e-3, {"delay_periods": 2, "omega_s": 300.0})
+    assert np.allclose(given.params.omega_s, 300.0)  # an explicit omega_s wins
+    for bad in (0, 1.5, True, "2"):
+        with pytest.raises(ParameterError, match="delay_periods"):
+            make_controller("ismc_plus", model, 1e-3, {"delay_periods": bad})
