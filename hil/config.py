@@ -96,6 +96,10 @@ class RecordingConfig:
 class SafetyConfig:
     missing_frame_limit: int = 20  # consecutive cycles without fresh feedback before a fault stop
     soft_start_s: float = 0.0  # blend the reference from the measured pose over this time
+    #: stale feedback: hold the last command this many cycles, then decay it toward gravity
+    #: with this time constant in cycles (hil.supervisor.StaleHold)
+    hold_cycles: int = 3
+    hold_decay_cycles: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -212,6 +216,8 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
     safety = SafetyConfig(
         missing_frame_limit=saf_t.integer("missing_frame_limit", 20, lo=1, hi=100000),
         soft_start_s=saf_t.number("soft_start_s", 0.0, lo=0.0, hi=60.0),
+        hold_cycles=saf_t.integer("hold_cycles", 3, lo=0, hi=100000),
+        hold_decay_cycles=saf_t.number("hold_decay_cycles", 4.0, lo=0.0, lo_open=True, hi=100000.0),
     )
     saf_t.finish()
     from hil.remote import parse_commands_table

@@ -244,7 +244,7 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     from hil.buses import command_lag, group_joints
     from hil.pacing import make_pacer
     from hil.readback import read_recording
-    from hil.service import make_supervisor
+    from hil.service import make_stale_hold, make_supervisor
     from hil.supervisor import FLAG_STOPPING, StopReason, controller_step
 
     path = os.fspath(path)
@@ -329,7 +329,7 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     startup_before = base - (period_ns // 2 if clock == "realtime" else 0)
     lo = 0
     prev_slot = -1  # slot of the controller's last step
-    held = np.zeros(n)  # the command held while feedback is missing
+    hold = make_stale_hold(cfg, controller)  # the command while feedback is missing, as the loop's
     for row, slot in zip(cycles, slots):
         k = int(row["seq"])
         hi = int(np.searchsorted(frame_cycles, k, side="right"))
@@ -362,10 +362,10 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
         reason = supervisor.check_feedback(q, dq, int(row["missing"]))
         step_dt = controller_step(int(row["missing"]), slot, prev_slot, dt)  # as the loop decides
         if step_dt is None:
-            tau_ctrl = held
+            tau_ctrl = hold.torque(q)
         else:
             tau_ctrl, state = controller.step(state, Measurement(q.copy(), dq.copy()), ref, step_dt)
-            held = tau_ctrl
+            hold.stepped(tau_ctrl)
             prev_slot = slot
         supervisor.limit_torque(tau_ctrl, tau_cmd)
         stopping = reason is not StopReason.NONE or supervisor.reason is not StopReason.NONE

@@ -18,8 +18,8 @@ from hil.frames import FrameBuffer
 from hil.record import cycle_dtype
 from hil.stats import LatencyHistogram
 from hil.softstart import blend
-from hil.supervisor import FLAG_HELD, FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, StopReason, Supervisor, \
-    controller_step
+from hil.supervisor import FLAG_HELD, FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, StaleHold, StopReason, \
+    Supervisor, controller_step
 
 #: how often (cycles) the loop reads drive status for faults besides EMCY frames
 DRIVE_CHECK_EVERY = 10
@@ -70,7 +70,8 @@ class ControlLoop:
                  supervisor: Supervisor, pacer: Pacer, sink: Any, frames: FrameBuffer, n_joints: int,
                  collect_timeout_s: float, lockstep: bool,
                  progress: Callable[[int, int], None] | None = None, soft_start_s: float = 0.0,
-                 remote: Any = None, command_lag: Sequence[int] = (), collect_window: float = COLLECT_WINDOW) -> None:
+                 remote: Any = None, command_lag: Sequence[int] = (), collect_window: float = COLLECT_WINDOW,
+                 stale_hold: StaleHold | None = None) -> None:
         self.buses = list(buses)
         self.map = joint_map
         self.controller = controller
@@ -95,6 +96,8 @@ class ControlLoop:
         self._ahead = tuple(i for i, lag in enumerate(lags) if lag)  # sent before the compute
         self._after = tuple(i for i, lag in enumerate(lags) if not lag)  # sent after it
         self.collect_window = collect_window
+        # the command on stale feedback (default: the last one held, no decay)
+        self.stale_hold = stale_hold or StaleHold(n_joints, None, hold_cycles=0, decay_cycles=1.0)
         self.q_start: np.ndarray | None = None
         self.stop_requested = False
         # preallocated per-cycle buffers: nothing below allocates per cycle but numpy temporaries
@@ -180,7 +183,6 @@ class ControlLoop:
         k = 0  # schedule slot: deadline k is base + k * period
         seq = 0  # cycles actually run (contiguous in the recording)
         last_step_k = -1  # slot of the controller's last step
-        self._tau_held = np.zeros(self.n)  # held while feedback is missing (zero before any step)
         missing_before = 0
         lockstep_wait = self.collect_timeout_s
         progress_every = max(1, int(0.1 / dt))
@@ -238,11 +240,11 @@ class ControlLoop:
             # #1574), bounded; on stale feedback it is not stepped and the last command is held
             step_dt = controller_step(missing, k, last_step_k, dt)
             if step_dt is None:
-                tau_ctrl = self._tau_held
+                tau_ctrl = self.stale_hold.torque(self.q)
                 soft |= FLAG_HELD
             else:
                 tau_ctrl, state = self.controller.step(state, Measurement(self.q.copy(), self.dq.copy()), ref, step_dt)
-                self._tau_held = tau_ctrl
+                self.stale_hold.stepped(tau_ctrl)
                 last_step_k = k
             flags = self.supervisor.limit_torque(tau_ctrl, self.tau_cmd) | soft
             if flags & FLAG_TORQUE_LIMITED and self.supervisor.torque_limited_cycles == 1:

@@ -24,7 +24,7 @@ from hil.pacing import make_pacer, prepare_realtime
 from hil.plant_main import scenario_reference
 from hil.frames import FrameBuffer, FrameCollector
 from hil.runtime import ControlLoop, JointMap, LoopResult
-from hil.supervisor import JointLimits, StopReason, Supervisor
+from hil.supervisor import JointLimits, StaleHold, StopReason, Supervisor
 from virtual_bus.timing import frame_duration_s
 
 #: How long a lockstep cycle waits for the plant's frames before counting them missing.
@@ -64,6 +64,14 @@ def build_controller(cfg: HilConfig) -> Any:
         raise HilError(f"{cfg.path}: joint names {list(cfg.joint_names)} do not match the URDF's "
                        f"{list(model.joint_names)} ({s.model_urdf})")
     return make_controller(cfg.controller.name, model, 1.0 / cfg.controller.rate_hz, cfg.controller.params)
+
+
+def make_stale_hold(cfg: HilConfig, controller: Any) -> StaleHold:
+    """The command on stale feedback (hil.supervisor.StaleHold), toward the controller's model's gravity."""
+    model = getattr(controller, "model", None)
+    gravity = getattr(model, "gravity", None)
+    return StaleHold(len(cfg.joints), gravity, hold_cycles=cfg.safety.hold_cycles,
+                     decay_cycles=cfg.safety.hold_decay_cycles)
 
 
 def make_supervisor(cfg: HilConfig, faults: Any = None) -> Supervisor:
@@ -181,6 +189,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                            collect_timeout_s=LOCKSTEP_COLLECT_TIMEOUT_S, lockstep=opts.clock == "lockstep",
                            progress=opts.progress, soft_start_s=cfg.safety.soft_start_s, remote=remote,
                            command_lag=tuple(command_lag(g.protocol, cfg.controller.io_schedule) for g in groups),
+                           stale_hold=make_stale_hold(cfg, controller),
                            collect_window=cfg.controller.collect_window)
         try:
             # every bus configured before any drive is enabled: an enabled joint at zero torque

@@ -6,6 +6,7 @@ torque to send and, if the robot must stop, why. The runtime carries out the sto
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -32,6 +33,46 @@ def controller_step(missing: int, k: int, last_step_k: int, period_s: float) -> 
     if last_step_k < 0:
         return period_s
     return min(k - last_step_k, MAX_STEP_PERIODS) * period_s
+
+
+class StaleHold:
+    """The command while feedback is stale and the controller is not stepped.
+
+    Holding the last command is right for a lost frame or two. Held longer, whatever in it is
+    not gravity (the feedback terms of a moving arm) keeps accelerating the joint, and a light
+    joint swings out within a few cycles (measured: a 6-DOF wrist at 2.4 rad/s after 15 held
+    cycles). So after ``hold_cycles`` the command decays, with a time constant of
+    ``decay_cycles``, toward the model's gravity torque g(q) at the last measured position,
+    which holds a still arm; the supervisor stops the robot after missing_frame_limit cycles.
+    Before the first step there is nothing to hold: zero. The loop and replay both use it.
+    """
+
+    def __init__(self, n_joints: int, gravity: Callable[[np.ndarray], np.ndarray] | None, *,
+                 hold_cycles: int, decay_cycles: float) -> None:
+        self._gravity = gravity
+        self.hold_cycles = hold_cycles
+        self.decay_cycles = decay_cycles
+        self._last = np.zeros(n_joints)
+        self._stepped = False
+        self._stale = 0
+        self._g: np.ndarray | None = None
+
+    def stepped(self, tau: np.ndarray) -> None:
+        """The controller stepped on fresh feedback and commanded ``tau``."""
+        self._last = tau
+        self._stepped = True
+        self._stale = 0
+        self._g = None
+
+    def torque(self, q: np.ndarray) -> np.ndarray:
+        """The command for one more cycle of stale feedback (q: the last measured position)."""
+        self._stale += 1
+        if self._stale <= self.hold_cycles or not self._stepped or self._gravity is None:
+            return self._last
+        if self._g is None:  # once per stale stretch: the position it started from
+            self._g = np.asarray(self._gravity(q), dtype=float)
+        weight = math.exp(-(self._stale - self.hold_cycles) / self.decay_cycles)
+        return self._g + weight * (self._last - self._g)
 
 
 class StopReason(enum.IntEnum):

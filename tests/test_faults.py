@@ -152,6 +152,42 @@ def test_plant_crash_is_lost_feedback(tmp_path: Path) -> None:
     assert read_recording(result["recording"]).complete
 
 
+def test_stale_feedback_decays_toward_gravity_and_replays(tmp_path: Path) -> None:
+    """Bursts of lost TPDOs: the first hold_cycles held cycles repeat the last command, later
+    ones move toward the model's gravity torque (hil.supervisor.StaleHold), and hil replay
+    reproduces every one of them bit for bit."""
+    from hil.config import load_config
+    from hil.replay import replay
+    from hil.service import build_controller
+    from hil.supervisor import FLAG_HELD
+
+    result = demo(tmp_path, 2.0, "burst:0.0005,40", "seed:3")  # ~6 cycles of frames per burst
+    rec = read_recording(result["recording"])
+    c = rec.cycles
+    cfg = load_config(CONFIGS / "arm3dof.toml")
+    model = build_controller(cfg).model
+    held = (c["flags"] & FLAG_HELD) != 0
+    runs = []  # (first held cycle, length) of every stretch of held cycles after a step
+    k = 1
+    while k < c.size:
+        if held[k] and not held[k - 1]:
+            n = int(np.argmin(held[k:])) if not held[k:].all() else c.size - k
+            runs.append((k, n))
+            k += n
+        k += 1
+    long_runs = [(k, n) for k, n in runs if n > cfg.safety.hold_cycles + 1]
+    assert long_runs, runs
+    for k, n in long_runs:
+        last = c["tau_ctrl"][k - 1]
+        for i in range(cfg.safety.hold_cycles):
+            assert np.array_equal(c["tau_ctrl"][k + i], last)
+        g = model.gravity(c["q"][k + cfg.safety.hold_cycles])
+        first, end = k + cfg.safety.hold_cycles, k + n - 1
+        assert np.linalg.norm(c["tau_ctrl"][end] - g) < np.linalg.norm(last - g)
+        assert np.linalg.norm(c["tau_ctrl"][end] - g) < np.linalg.norm(c["tau_ctrl"][first] - g) or n == cfg.safety.hold_cycles + 1
+    assert replay(result["recording"]).identical
+
+
 @pytest.mark.parametrize("fault,injected", [
     ("burst:0.002,5", "burst_dropped"),
     ("delay:0.002,0.003", "delay_spikes"),

@@ -63,3 +63,29 @@ def test_lost_feedback_wins_after_the_streak() -> None:
     named = Supervisor(LIMITS, missing_frame_limit=1, joint_names=NAMES)
     assert named.check_feedback(q, dq, 1, lambda: ["joint2 (node 2) on can0"]) is StopReason.FEEDBACK_LOST
     assert named.detail == "no feedback from joint2 (node 2) on can0 for 1 consecutive cycles"
+
+
+def test_stale_hold_holds_then_decays_toward_gravity() -> None:
+    from hil.supervisor import StaleHold
+
+    g = np.array([1.0, -2.0, 0.5])
+    seen: list[np.ndarray] = []
+
+    def gravity(q: np.ndarray) -> np.ndarray:
+        seen.append(q.copy())
+        return g
+
+    hold = StaleHold(3, gravity, hold_cycles=2, decay_cycles=4.0)
+    assert np.array_equal(hold.torque(np.zeros(3)), np.zeros(3))  # nothing stepped yet: zero, never g(0)
+    assert not seen
+    last = np.array([5.0, 5.0, -5.0])
+    hold.stepped(last)
+    q = np.array([0.1, 0.2, 0.3])
+    out = [hold.torque(q) for _ in range(12)]
+    assert all(np.array_equal(t, last) for t in out[:2])  # a lost frame or two: the last command
+    dist = [float(np.max(np.abs(t - g))) for t in out[1:]]
+    assert all(b < a for a, b in zip(dist, dist[1:]))  # then strictly toward g(q)
+    assert np.allclose(out[2], g + np.exp(-1 / 4.0) * (last - g))
+    assert len(seen) == 1 and np.array_equal(seen[0], q)  # g once per stale stretch
+    hold.stepped(np.zeros(3))  # fresh feedback: the next stretch starts from the new command
+    assert np.array_equal(hold.torque(q), np.zeros(3))
