@@ -6,9 +6,33 @@ Cycle k, as the loop calls it: ``begin_cycle()`` (nothing: MIT has no SYNC), ``c
 
 One-period state delay: a motor answers a command with the state it had when the command
 arrived, and the host reads that answer at the next cycle. So the state used at cycle k is
-the reply to the command of cycle k-1 (at cycle 0: the reply to ENTER_MOTOR_MODE). MIT frames
-carry no sequence number, so a reply that arrives after its deadline is indistinguishable from
-the next one; it is used as the freshest state and the lateness shows in ``counters.missing``.
+the reply to the command of cycle k-1 (at cycle 0: the reply to ENTER_MOTOR_MODE).
+
+Matching replies to commands: MIT frames carry no sequence number, but a motor answers every
+frame it gets exactly once, and one bus keeps their order. So the driver counts, per motor, the
+replies it is owed (frames sent minus replies read): the cycle's feedback is in when every motor
+owes nothing, i.e. its last reply read answers its last command. A reply that misses its
+deadline stays owed, so the next cycle waits for it *and* for the answer to the newer command,
+and takes the newer one. (Taking the first reply of a cycle as "the" reply instead would, after
+one late reply, read every later cycle's feedback one command behind, for good: each miss would
+add a period of delay until the loop goes unstable.)
+
+At the deadline, a motor that still owes is missing (``counters.missing``: the loop holds its
+torque) unless it owes only the answer to the last command and did answer during the cycle:
+then the reply read answers the command before, one period older than usual, and is used.
+
+A reply that never comes (lost on the wire) cannot be told from a late one by counting alone,
+and must not be waited for forever. A motor that answers in every cycle yet still owes at
+``LOST_AFTER`` deadlines in a row has its debt written off (``counters.extra
+["replies_written_off"]``), but the next collect still waits (to its deadline, and without
+calling the motor missing) for as many replies more: if they were late, they come, and the
+newest reply is again the answer to the last command; if they were lost, they are forgotten
+at that deadline. A motor that still owes at a deadline ``LOST_AFTER_S`` after its last command
+(the long waits of lockstep) has its debt written off and forgotten at once. A reply that
+comes when none is owed or awaited is counted (``"late_replies"``) and taken: it is the
+newest state; and while written-off replies are unaccounted for, ``collect`` also reads what
+is already queued once its wait is over, so that a written-off reply that came after all
+cannot leave the answer to the last command unread behind it.
 
 Pure torque control only: kp = kd = 0, t_ff = τ, clamped to the motor's T range (counted in
 ``counters.extra["torque_clamped"]``). A non-finite τ is sent as 0 and counted
@@ -41,6 +65,16 @@ from drivers.mit.models import MitMotor
 __all__ = ["MitBus", "MitMotor", "DEFAULT_START_TIMEOUT", "CYCLIC_SEND_TIMEOUT"]
 
 DEFAULT_START_TIMEOUT = 5.0
+#: Deadlines in a row at which a motor that did answer still owes a reply before that reply is
+#: written off as lost (see module doc). After a stall the backlog of replies takes cycles to
+#: drain (at 1 Mbit/s the bus has ~40 % to spare for it), answering about one per cycle: too
+#: few deadlines here take such late replies for lost, and then a late one for the answer to
+#: the next command (2 did, in a realtime demo with 4 ms wire stalls; a lost reply, rare on
+#: CAN, costs this many waits to the deadline).
+LOST_AFTER = 4
+#: A reply not in this long after the last command was sent is lost, not late (a live bus
+#: answers in well under a millisecond; lockstep waits 20 ms and more for a reply).
+LOST_AFTER_S = 0.01
 #: Longest a cyclic send may wait for room in the adapter's TX queue (s). A full queue is
 #: counted (extra["tx_errors"]), not waited out: the loop's deadline matters more.
 CYCLIC_SEND_TIMEOUT = 0.001
@@ -92,8 +126,18 @@ class MitBus:
         self._q = [0.0] * n
         self._dq = [0.0] * n
         self._tau = [0.0] * n
-        self._fresh = [True] * n
-        self._n_missing = 0
+        self._owed = [0] * n  # per motor: frames sent that it has not answered yet
+        self._n_missing = 0  # motors that owe a reply
+        self._heard = [False] * n  # per motor: a reply read in this collect
+        self._short = [0] * n  # per motor: deadlines in a row at which it answered yet still owed
+        self._stale = [False] * n  # per motor: missing at the last deadline
+        self._extra = [0] * n  # per motor: written-off replies this collect still waits for
+        self._n_extra = 0  # motors with such replies
+        self._unaccounted = 0  # written-off replies not seen since: read what is queued after the wait
+        self._sent_at = 0.0  # monotonic time of the last send_torques
+        self._irregular = False  # stale flags or short counts set at a deadline: to clear at a clean one
+        self._unsent = [False] * n  # per motor: its last command could not be sent
+        self._any_unsent = False
         self._status = [DriveStatus(joint=m.name, node_id=m.motor_id) for m in self.motors]
         self._engaged = False  # some motor may be in motor mode: stop() must exit it
         self._active = False  # start() completed: torque commands accepted
@@ -107,7 +151,7 @@ class MitBus:
         # Per motor: reply code -> joint-side value tables, i.e. m.joint_position(uint_to_float(u, ...))
         # for every code u (built with those very functions, so decoding is a lookup).
         self._rx = [self._joint_tables(m) for m in self.motors]
-        for key in ("torque_clamped", "torque_nonfinite", "tx_errors", "late_replies"):
+        for key in ("torque_clamped", "torque_nonfinite", "tx_errors", "late_replies", "replies_written_off"):
             self.counters.extra.setdefault(key, 0)
 
     _JOINT_TABLES: dict[tuple[object, ...], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = {}
@@ -197,11 +241,21 @@ class MitBus:
         self._q[i] = q_tab[(data[1] << 8) | data[2]]
         self._dq[i] = dq_tab[(data[3] << 4) | (b4 >> 4)]
         self._tau[i] = tau_tab[((b4 & 0xF) << 8) | data[5]]
-        if self._fresh[i]:
-            c.extra["late_replies"] += 1  # a second reply for one command: an earlier one was late
-        else:
-            self._fresh[i] = True
-            self._n_missing -= 1
+        self._heard[i] = True
+        owed = self._owed[i]
+        if owed:
+            self._owed[i] = owed - 1
+            if owed == 1:
+                self._n_missing -= 1
+        else:  # the answer to a frame whose reply was written off: late, and the newest state
+            c.extra["late_replies"] += 1
+            if self._unaccounted:
+                self._unaccounted -= 1
+            extra = self._extra[i]
+            if extra:
+                self._extra[i] = extra - 1
+                if extra == 1:
+                    self._n_extra -= 1
         if damiao:
             error: int | None = b0 >> 4
         elif n == 8:
@@ -217,13 +271,65 @@ class MitBus:
             st.state = "FAULT"
 
     def _expect_reply(self, i: int) -> None:
-        if self._fresh[i]:
-            self._fresh[i] = False
+        if not self._owed[i]:
             self._n_missing += 1
+        self._owed[i] += 1
+
+    def _reset_replies(self) -> None:
+        n = len(self.motors)
+        self._owed = [0] * n
+        self._heard = [False] * n
+        self._short = [0] * n
+        self._stale = [False] * n
+        self._n_missing = 0
+        self._extra = [0] * n
+        self._n_extra = 0
+        self._unaccounted = 0
+        self._irregular = False
+        self._unsent = [False] * n
+        self._any_unsent = False
+
+    def _settle(self) -> int:
+        """At the deadline: forget the written-off replies that did not come; how many motors
+        are missing (see module doc); write off the replies of a motor that answered yet owed at
+        LOST_AFTER deadlines in a row (awaited once more), or long after the last command."""
+        if self._n_extra:
+            self._extra, self._n_extra = [0] * len(self._extra), 0
+        if not self._n_missing:  # every motor answered its last command (the usual cycle)
+            if self._irregular:
+                n = len(self._owed)
+                self._stale, self._short, self._irregular = [False] * n, [0] * n, False
+            return 0
+        owed, heard, short, stale = self._owed, self._heard, self._short, self._stale
+        overdue = time.monotonic() - self._sent_at >= LOST_AFTER_S
+        missing = 0
+        for i, n in enumerate(owed):
+            if not n:
+                short[i] = 0
+                stale[i] = False
+                continue
+            stale[i] = n > 1 or not heard[i]
+            missing += stale[i]
+            if not heard[i]:  # silent this cycle (stalled, or dead): whatever it owes may still come
+                short[i] = 0
+                continue
+            short[i] += 1
+            if overdue or short[i] >= LOST_AFTER:
+                owed[i] = 0
+                short[i] = 0
+                self._n_missing -= 1
+                self.counters.extra["replies_written_off"] += n
+                self._unaccounted += n
+                if not overdue:  # perhaps late: the next collect waits for them too
+                    self._extra[i] = n
+                    self._n_extra += 1
+        self._irregular = True  # stale flags or short counts to clear at the next clean deadline
+        return missing
 
     def _receive(self, deadline: float) -> int:
-        """Receive until no reply is outstanding or the deadline passes; returns outstanding count."""
-        while self._n_missing:
+        """Receive until no reply is owed or awaited, or the deadline passes; returns how many
+        motors owe one."""
+        while self._n_missing or self._n_extra:
             remaining = deadline - time.monotonic()
             try:
                 msg = self._bus.recv(timeout=remaining if remaining > 0.0 else 0.0)
@@ -237,7 +343,7 @@ class MitBus:
         return self._n_missing
 
     def _drain(self) -> None:
-        """Process whatever is already queued (stale replies from before start)."""
+        """Process whatever is already queued (stale replies from before start, late ones)."""
         try:
             while (msg := self._bus.recv(timeout=0.0)) is not None:
                 self._on_frame(msg)
@@ -249,13 +355,14 @@ class MitBus:
             self._expect_reply(i)
             self._send(self._message(m, special_frame(kind)), cyclic=False)
         if self._receive(deadline):
-            missing = [f"{m.name} (id 0x{m.motor_id:X})" for i, m in enumerate(self.motors) if not self._fresh[i]]
+            missing = [f"{m.name} (id 0x{m.motor_id:X})" for i, m in enumerate(self.motors) if self._owed[i]]
             for i, m in enumerate(self.motors):
-                if not self._fresh[i]:
+                if self._owed[i]:
                     self._status[i].lifecycle = DriveLifecycle.FAULT
                     self._status[i].state = "NO REPLY"
             raise DriveTimeoutError(
                 f"MitBus {self.name}: no reply to {kind.name} from {', '.join(missing)} within {timeout:g} s")
+        self._heard = [False] * len(self.motors)
 
     # ------------------------------------------------------------------ CyclicBus
 
@@ -268,7 +375,9 @@ class MitBus:
         """
         deadline = time.monotonic() + timeout
         self._active = False
+        self._reset_replies()
         self._drain()
+        self._reset_replies()  # what the drain read answered frames of an earlier session
         self._engaged = True
         if self.clear_errors_on_start:
             for m in self.motors:
@@ -292,19 +401,34 @@ class MitBus:
     def collect(self, deadline: float) -> int:
         """Receive the replies to the previous cycle's commands (one-period delay, see module doc).
 
-        Returns how many motors are still missing a reply at ``deadline`` (also added to
-        ``counters.missing``); their feedback keeps the last value received.
+        Waits until every motor answered every frame sent to it (so a reply that was late last
+        cycle is read, and then the answer to the newer command), or the deadline. Returns how
+        many motors are missing at ``deadline`` (also added to ``counters.missing``; see the
+        module doc); their feedback keeps the newest value received.
 
         :raises DriveError: only if the bus itself fails (bad frames are counted, not raised).
         """
-        missing = self._receive(deadline)
+        self._receive(deadline)
+        if self._unaccounted:
+            self._drain()
+        missing = self._settle()
+        heard = self._heard
+        if self._any_unsent:  # a motor whose command never went out has no new state either
+            unsent = self._unsent
+            for i, u in enumerate(unsent):
+                unsent[i] = u and not heard[i] and not self._owed[i]
+                missing += unsent[i]
+            self._any_unsent = any(unsent)  # until the next send_torques, for missing_joints()
+        for i in range(len(heard)):
+            heard[i] = False
         if missing:
             self.counters.missing += missing
         return missing
 
     def missing_joints(self) -> tuple[str, ...]:
-        """Motors (with ids) whose reply to the last command has not arrived."""
-        return tuple(f"{m.name} (id 0x{m.motor_id:X})" for m, fresh in zip(self.motors, self._fresh) if not fresh)
+        """Motors (with ids) that were missing at the last deadline."""
+        return tuple(f"{m.name} (id 0x{m.motor_id:X})" for m, stale, unsent in zip(self.motors, self._stale, self._unsent)
+                     if stale or unsent)
 
     def feedback(self, position: np.ndarray, velocity: np.ndarray, torque: np.ndarray) -> None:
         """Latest joint-side state: rad, rad/s, N·m (the reply's measured torque)."""
@@ -324,7 +448,11 @@ class MitBus:
         extra = self.counters.extra
         isfinite = math.isfinite
         fd = self.fd
-        fresh = self._fresh
+        owed = self._owed
+        self._sent_at = time.monotonic()
+        if self._any_unsent:
+            self._unsent = [False] * len(owed)
+            self._any_unsent = False
         send = self._send
         Message = can.Message
         for i, m in enumerate(self.motors):
@@ -341,11 +469,14 @@ class MitBus:
                 t = t_max
                 extra["torque_clamped"] += 1
             code = enc.encode(t)  # float_to_uint(t, t_min, t_max, T_BITS)
-            if fresh[i]:  # _expect_reply
-                fresh[i] = False
-                self._n_missing += 1
-            send(Message(arbitration_id=m.motor_id, data=head + bytes((nibble | (code >> 8), code & 0xFF)),
-                         is_extended_id=False, is_fd=fd, bitrate_switch=fd), cyclic=True)
+            if send(Message(arbitration_id=m.motor_id, data=head + bytes((nibble | (code >> 8), code & 0xFF)),
+                            is_extended_id=False, is_fd=fd, bitrate_switch=fd), cyclic=True):
+                if not owed[i]:  # _expect_reply
+                    self._n_missing += 1
+                owed[i] += 1
+            else:  # not on the wire: no answer to wait for, but next cycle's feedback is stale
+                self._unsent[i] = True
+                self._any_unsent = True
 
     def statuses(self) -> list[DriveStatus]:
         """Copies of the per-motor status (faults are latched until the next start())."""
@@ -371,7 +502,6 @@ class MitBus:
             if st.lifecycle is not DriveLifecycle.FAULT:
                 st.lifecycle = DriveLifecycle.INACTIVE
                 st.state = "REST"
-        self._fresh = [True] * len(self.motors)
-        self._n_missing = 0
+        self._reset_replies()
         if failures:
             raise DriveError(f"MitBus {self.name}: stop incomplete: {'; '.join(failures)}")

@@ -1,0 +1,259 @@
+"""MIT replies matched to the commands they answer when replies come late (realtime HIL).
+
+MIT frames carry no sequence number: a motor answers every frame once, in order. The host
+must take, at each cycle, the answer to its *last* command. The bug this guards against: after
+one late reply, the host took the first reply of each cycle as "the" reply, i.e. the answer to
+the command before, for good, so every late reply added a period of delay to the loop until it
+went unstable (`hil demo --config configs/arm3dof_mit.toml` in realtime, VELOCITY_LIMIT after a
+few seconds).
+
+Real hub process, real realtime plant process (the emulated motors answer each command with
+the torque they apply, so a reply names the command it answers), the host's MitBus and codecs.
+A late reply is made deterministically: the plant is stopped (SIGSTOP, and waited until it is
+stopped) before a command goes out, so that command's reply cannot come before the deadline;
+then it is resumed. No sleeps, no timing asserts: every wait is for a message or a process state.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Iterator
+
+import can
+import numpy as np
+import pytest
+
+from drivers.mit import MitBus, MitMotor, model
+from hil.buses import group_joints, mit_flavour, mit_motors
+from hil.config import load_config
+from hil.procs import Child
+from virtual_bus.mit_device import MitDeviceGroup
+from tests.conftest import CONFIGS
+
+WAIT = 5.0  # generous deadline for replies that will come (never a sleep)
+CONFIG = CONFIGS / "arm3dof_mit.toml"
+
+
+class Host:
+    """The host side of one cycle as the loop runs it: collect, feedback, send."""
+
+    def __init__(self, bus: MitBus) -> None:
+        self.bus = bus
+        n = len(bus.motors)
+        self.q, self.dq, self.tau = np.zeros(n), np.zeros(n), np.zeros(n)
+
+    def collect(self, deadline: float) -> int:
+        missing = self.bus.collect(deadline)
+        self.bus.feedback(self.q, self.dq, self.tau)
+        return missing
+
+    def step(self, tau_cmd: np.ndarray) -> int:
+        missing = self.collect(time.monotonic() + WAIT)
+        self.bus.send_torques(tau_cmd)
+        return missing
+
+
+def torque_step(m: MitMotor) -> float:
+    """One reply torque code, joint side."""
+    return m.ranges.step("t") * m.gear_ratio
+
+
+def commands(k: int) -> np.ndarray:
+    """Distinct small torques per cycle (joint side, N·m): ~1 N·m apart, many codes apart."""
+    return np.array([0.5 + 1.0 * (k % 7), -1.0 - 1.1 * (k % 5), 0.2 + 0.9 * (k % 3)])
+
+
+@pytest.fixture
+def rig(sock_dir: Path, tmp_path: Path) -> Iterator[tuple[Host, Child]]:
+    sock = sock_dir / "can0.sock"
+    hub = Child.python("hub", "hil.cli", ["bus", "--socket", str(sock), "--timing", "realtime", "--bitrate", "1000000"],
+                       log_path=str(tmp_path / "hub.log"))
+    plant = bus = host = None
+    try:
+        assert hub.wait_line("READY", 20).endswith(str(sock))
+        plant = Child.python("plant", "hil.cli", ["plant", "--clock", "realtime", "--config", str(CONFIG),
+                                                  "--bus", f"can0=hilbus:{sock}"], log_path=str(tmp_path / "plant.log"))
+        assert plant.wait_line("READY", 60).startswith("READY plant arm3dof realtime")
+        group = group_joints(load_config(CONFIG))[0]
+        bus = can.Bus(interface="hilbus", channel=str(sock), name="host")
+        host = Host(MitBus(bus, mit_motors(group), name="can0", reply_flavour=mit_flavour(group)))
+        host.bus.start(WAIT)
+        yield host, plant
+    finally:
+        if host is not None:
+            host.bus.stop()
+        if bus is not None:
+            bus.shutdown()
+        if plant is not None:
+            if plant.proc.poll() is None:
+                plant.proc.send_signal(signal.SIGCONT)
+            plant.close()
+        hub.close()
+
+
+def assert_answers(host: Host, sent: np.ndarray) -> None:
+    """The feedback read is the motors' answer to `sent` (each reply reports the torque the
+    motor applies: the command it just got, quantized)."""
+    steps = np.array([torque_step(m) for m in host.bus.motors])
+    assert np.all(np.abs(host.tau - sent) <= steps), (host.tau, sent)
+
+
+def test_after_a_late_reply_the_feedback_answers_the_last_command(rig: tuple[Host, Child]) -> None:
+    host, plant = rig
+    sent = None
+    for k in range(5):  # on time: each cycle reads the answer to the previous cycle's command
+        assert host.step(commands(k)) == 0
+        if sent is not None:
+            assert_answers(host, sent)
+        sent = commands(k)
+    assert host.collect(time.monotonic() + WAIT) == 0  # every reply is in: nothing owed
+    assert_answers(host, sent)
+
+    # the plant stalls: the next command's reply cannot come before this cycle's deadline
+    os.kill(plant.proc.pid, signal.SIGSTOP)
+    _, status = os.waitpid(plant.proc.pid, os.WUNTRACED)
+    assert os.WIFSTOPPED(status)
+    late = commands(10)
+    host.bus.send_torques(late)
+    assert host.collect(time.monotonic()) == 3  # deadline already passed: missing, feedback held
+    assert_answers(host, sent)
+    newer = commands(11)
+    host.bus.send_torques(newer)  # the loop holds its last torque, here a new one: any command
+    os.kill(plant.proc.pid, signal.SIGCONT)
+
+    # the late reply comes, then the answer to the newer command: the newer one is the feedback
+    assert host.collect(time.monotonic() + WAIT) == 0
+    assert_answers(host, newer)
+    sent = newer
+    for k in range(12, 20):  # and the loop is back to one command behind, not two
+        assert host.step(commands(k)) == 0
+        assert_answers(host, sent)
+        sent = commands(k)
+    extra = host.bus.counters.extra
+    assert extra["late_replies"] == 0 and extra["replies_written_off"] == 0, extra
+
+
+# ---------------------------------------------------------------------------- lost replies
+# A reply lost on the wire cannot be told from a late one by counting. The rules
+# (drivers/mit/drive.py): a motor that answers yet still owes, at LOST_AFTER deadlines in a row or
+# at a deadline long after its last command, has the rest written off; a written-off reply that
+# turns up after all is newer than the one read, so it is taken. Back to back on a python-can
+# virtual bus, with the device's frames handled, held or lost by hand, so that "lost" and
+# "late" are exact.
+
+AK80_9 = model("AK80-9").ranges
+SHORT = 0.2  # deadline for a reply that will not come: the collect returns at it, nothing asserted on time
+
+
+class Device:
+    """The emulated motors, fed frame by frame by the test."""
+
+    def __init__(self, bus: can.BusABC, motors: list[MitMotor]) -> None:
+        self.bus, self.group = bus, MitDeviceGroup(bus, motors)
+
+    def take(self, n: int) -> list[can.Message]:
+        out = []
+        for _ in range(n):
+            msg = self.bus.recv(WAIT)
+            assert msg is not None
+            out.append(msg)
+        return out
+
+    def answer(self, msgs: list[can.Message]) -> None:
+        for msg in msgs:
+            self.group.handle(msg, time.monotonic())
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[MitBus, Device]]:
+    channel = f"mit-rt-{uuid.uuid4().hex}"
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    dev_bus = can.Bus(interface="virtual", channel=channel)
+    motors = [MitMotor("j1", 1, AK80_9, gear_ratio=4.0), MitMotor("j2", 2, AK80_9, gear_ratio=4.0)]
+    host, dev = MitBus(host_bus, motors, name="test"), Device(dev_bus, motors)
+    try:
+        starter = threading.Thread(target=lambda: dev.answer(dev.take(2)))  # the ENTER_MOTOR_MODE frames
+        starter.start()
+        host.start(WAIT)
+        starter.join(WAIT)
+        yield host, dev
+    finally:
+        host_bus.shutdown()
+        dev_bus.shutdown()
+
+
+def feedback_torque(host: MitBus) -> np.ndarray:
+    q, dq, tau = np.zeros(2), np.zeros(2), np.zeros(2)
+    host.feedback(q, dq, tau)
+    return tau
+
+
+def close_to(tau: np.ndarray, expected: list[float], host: MitBus) -> bool:
+    return bool(np.all(np.abs(tau - np.array(expected)) <= torque_step(host.motors[0])))
+
+
+@pytest.mark.parametrize("rule", ["long after the command", "deadlines in a row"])
+def test_a_lost_reply_is_written_off_and_the_replies_that_came_are_the_feedback(
+        pair: tuple[MitBus, Device], rule: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    import drivers.mit.drive as drive
+
+    if rule == "deadlines in a row":  # the realtime case: deadlines come a period after the command
+        monkeypatch.setattr(drive, "LOST_AFTER_S", math.inf)
+        grace = drive.LOST_AFTER
+    else:  # the lockstep case: SHORT is far beyond any reply latency
+        assert SHORT > drive.LOST_AFTER_S
+        grace = 1
+    host, dev = pair
+    host.send_torques([1.0, 2.0])
+    j1, j2 = dev.take(2)
+    dev.answer([j1])  # j2's reply is lost
+    assert host.collect(time.monotonic() + SHORT) == 1
+    assert host.missing_joints() == ("j2 (id 0x2)",)
+    for n in range(1, drive.LOST_AFTER + 1):
+        cmd = [1.0 + 2 * n, 2.0 + 2 * n]
+        host.send_torques(cmd)
+        dev.answer(dev.take(2))
+        # j2 owes one more reply than it will ever send; it answers, so it is not missing, and
+        # its newest reply is the feedback
+        assert host.collect(time.monotonic() + SHORT) == 0
+        assert close_to(feedback_torque(host), cmd, host)
+        assert host.counters.extra["replies_written_off"] == (1 if n >= grace else 0)
+    # the written-off reply may still be awaited (to the deadline, realtime rule) once; then
+    # nothing more is owed: back to normal
+    for deadline, cmd in ((SHORT, [17.0, 18.0]), (WAIT, [19.0, 20.0])):
+        host.send_torques(cmd)
+        dev.answer(dev.take(2))
+        assert host.collect(time.monotonic() + deadline) == 0
+        assert close_to(feedback_torque(host), cmd, host)
+    assert host.counters.extra["late_replies"] == 0
+    assert host.counters.extra["replies_written_off"] == 1
+    assert host.counters.missing == 1
+
+
+def test_a_written_off_reply_that_comes_after_all_is_not_mistaken_for_the_next(pair: tuple[MitBus, Device]) -> None:
+    host, dev = pair
+    held = None
+    for cmd in ([1.0, 2.0], [3.0, 4.0], [5.0, 6.0]):  # j2 answers every command one cycle late
+        host.send_torques(cmd)
+        j1, j2 = dev.take(2)
+        dev.answer([j1] + ([held] if held is not None else []))
+        held = j2
+        host.collect(time.monotonic() + SHORT)
+    assert host.counters.extra["replies_written_off"] == 1  # answering, yet owing
+    host.send_torques([7.0, 8.0])
+    j1, j2 = dev.take(2)
+    dev.answer([held, j1, j2])  # the written-off reply comes after all, then the answers to [7, 8]
+    assert host.collect(time.monotonic() + WAIT) == 0
+    # j2's late reply was counted as the answer to [7, 8]; the reply queued behind it is newer:
+    # taken (and counted late), so the next cycle does not start one reply behind
+    assert close_to(feedback_torque(host), [7.0, 8.0], host)
+    assert host.counters.extra["late_replies"] == 1
+    host.send_torques([9.0, 10.0])
+    dev.answer(dev.take(2))
+    assert host.collect(time.monotonic() + WAIT) == 0
+    assert close_to(feedback_torque(host), [9.0, 10.0], host)
