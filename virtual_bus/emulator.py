@@ -6,6 +6,21 @@ trigger (SYNC for CiA 402, a complete command round for MIT) and before every to
 as the controller. The arm is held (brakes on) until the controller starts cycling.
 In realtime, a SYNC is answered first (from the arm as integrated so far) and the next period
 is integrated once every SYNC bus answered the cycle's SYNC, while the controller computes.
+
+MIT motors have no SYNC: each applies a command when it arrives and answers at once with the
+arm's state at that instant; the commands of one cycle arrive a frame time apart. In realtime
+the arm is integrated to each frame's arrival on the torques that held until it, exactly as
+if it were integrated first, but not on the way from a frame to its answer: the answer reports
+the arm predicted to the arrival (accelerations from the dynamics at both ends of the span,
+taken to vary linearly: within a quarter of the replies' velocity resolution of the exact
+state, tests/test_mit_realtime.py), and the exact integration of the round's spans follows
+once the round is complete, while the controller computes. While no frame comes the arm is
+kept within MIT_CATCH_UP_S of the wall clock; a frame that finds it further behind than
+MIT_PREDICT_MAX_S, a special frame (it may enable or disable a drive), or a drive fault or
+disturbance step due in the span is answered after integrating. (Integrating first put
+~0.1-0.3 ms of plant work per frame, on a loaded host, between each command and its answer,
+and the round's three in a row: the last reply of a 1 kHz cycle came close to the cycle's end,
+often after it.)
 """
 from __future__ import annotations
 
@@ -24,6 +39,14 @@ from virtual_bus.bus import HubBus
 from virtual_bus.errors import VirtualBusError
 
 CLOCKS = ("realtime", "lockstep")
+#: Realtime MIT: a frame that finds the arm integrated to within this of its arrival is answered
+#: from the arm predicted to that instant, before the integration catches up (module doc).
+#: A round's three spans since the last catch-up take up to ~0.5 ms.
+MIT_PREDICT_MAX_S = 0.8e-3
+#: Realtime MIT: while no frame comes, the arm is integrated to the wall clock this long after
+#: the last frame and then as often, so that a frame's span is short (the prediction's error
+#: grows as its cube: over 0.4 ms it stays under a quarter of the velocity resolution).
+MIT_CATCH_UP_S = 0.4e-3
 
 
 class EmulatorError(VirtualBusError):
@@ -125,6 +148,14 @@ class Emulator:
         #: realtime: every SYNC is answered at once, and each period is integrated right after
         #: every SYNC bus answered its SYNC of the cycle
         self._predict = clock == "realtime" and bool(sync_buses)
+        #: realtime with MIT buses only: answer first from the predicted arm (module doc); the
+        #: spans answered so and not integrated yet (end, torques held over it), and the
+        #: predicted state at the last one's end
+        self._mit_realtime = clock == "realtime" and not sync_buses
+        self._mit_spans: list[tuple[float, np.ndarray]] = []
+        self._mit_pred: tuple[float, np.ndarray, np.ndarray] = (0.0, plant.q, plant.dq)
+        #: wall clock of the next catch-up with no frames (MIT_CATCH_UP_S after the last frame)
+        self._mit_catch_up_at = 0.0
         #: SYNC buses (by position in self.buses) answered since the last integration, and the
         #: wall clock of the first of those SYNCs (the cycle boundary)
         self._answered: set[int] = set()
@@ -175,7 +206,9 @@ class Emulator:
         return hold
 
     def _publish_state(self) -> None:
-        q, dq = self.plant.q, self.plant.dq  # copies
+        self._publish(self.plant.q, self.plant.dq)  # copies
+
+    def _publish(self, q: np.ndarray, dq: np.ndarray) -> None:
         if self._whole:
             self.buses[0].group.set_state(q, dq)
             return
@@ -302,14 +335,87 @@ class Emulator:
                 self._trigger(now)
             eb.group.on_sync(self.device_time(now))
             return
-        if self.clock == "realtime" and self._primary is None:
-            # MIT motors apply a command on receipt: the arm must be where it is now first.
+        if self._mit_realtime:
+            # MIT motors apply a command on receipt and answer with the arm as it is now.
             # CiA 402 drives latch RPDOs until the next SYNC, so nothing moves here.
-            self._advance_realtime(now)
-            self._publish_state()
+            if self._handle_mit_realtime(eb, msg, now):
+                self._trigger(now)
+            return
         round_complete = eb.group.handle(msg, self.device_time(now))
         if round_complete and self._primary is None:
             self._trigger(now)
+
+    def _handle_mit_realtime(self, eb: EmulatedBus, msg: can.Message, now: float) -> bool:
+        """One frame on a realtime MIT bus (module doc): answered from the arm predicted to
+        `now`; the exact integration of the spans since the arm's integrated time, each on the
+        torques that held over it, waits until the command round is complete (or the arm is
+        idle, or must be exact). Returns whether the frame completed a command round."""
+        t = now - self._t0
+        if (not self._released or _is_special(msg) or t - self.plant.t > MIT_PREDICT_MAX_S
+                or self._event_within(t - self.plant.t)):
+            self._flush_spans()
+            self._advance_realtime(now)  # integrate first, exactly
+            self._publish_state()
+            self._mit_catch_up_at = now + MIT_CATCH_UP_S
+            return bool(eb.group.handle(msg, now))
+        if self._mit_spans:
+            t_last, q, dq = self._mit_pred
+        else:  # a round begins: the brakes as a drive left them (a plain command changes none)
+            self._update_brakes()
+            t_last, q, dq = self.plant.t, None, None
+        held = self._torques().copy()  # the torques since t_last, until this frame
+        if t > t_last:
+            if q is None:
+                q, dq = self.plant.q, self.plant.dq
+            q, dq = self._predicted(t_last, q, dq, t - t_last, held)
+            self._mit_spans.append((t, held))
+            self._mit_pred = (t, q, dq)
+        if q is not None:
+            self._publish(q, dq)
+        done = bool(eb.group.handle(msg, now))
+        if done:
+            self._flush_spans()
+        self._mit_catch_up_at = now + MIT_CATCH_UP_S
+        return done
+
+    def _flush_spans(self) -> None:
+        """Integrate the arm exactly over the spans the answers were predicted for."""
+        if not self._mit_spans:
+            return
+        for t_end, tau in self._mit_spans:
+            self.plant.advance_to(t_end, tau)
+            self._apply_brakes()
+        self._mit_spans.clear()
+        self._publish_state()
+
+    def _event_within(self, span: float) -> bool:
+        """A drive fault or a disturbance step due in the next `span` of plant time?"""
+        t1 = self.plant.t + span
+        if self._faults and self._faults[0].at_s <= t1:
+            return True
+        step = getattr(self.plant.disturbance, "step_time_s", None)
+        return step is not None and self.plant.t < step <= t1
+
+    def _predicted(self, t: float, q: np.ndarray, dq: np.ndarray, span: float,
+                   tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The arm `span` after state (t, q, dq) on `tau` (braked joints stay where they are
+        held): the accelerations at both ends (the far one at the Taylor-predicted state), taken
+        to vary linearly over the span; velocity error O(span³)."""
+        plant, fd = self.plant, self.plant.model.forward_dynamics
+        a0 = fd(q, dq, tau - plant.disturbance_at(t))
+        a1 = fd(q + span * (dq + (0.5 * span) * a0), dq + span * a0, tau - plant.disturbance_at(t + span))
+        q_next = q + span * (dq + (span / 6.0) * (2.0 * a0 + a1))
+        dq_next = dq + (0.5 * span) * (a0 + a1)
+        if self._braked.any():
+            q_next[self._braked] = q[self._braked]
+            dq_next[self._braked] = 0.0
+        return q_next, dq_next
+
+    def _next_poll(self, dev: float) -> float:
+        """When the drives' timers are next due (device time); realtime MIT: also when the arm
+        should next catch up with the wall clock."""
+        due = min(b.group.poll(dev) for b in self.buses)
+        return min(due, max(self._mit_catch_up_at, dev)) if self._mit_realtime else due
 
     def run(self) -> EmulatorStats:
         """Serve frames until stop(); one bus is read directly, several by select() on their
@@ -366,7 +472,7 @@ class Emulator:
                 now = time.monotonic()
                 dev = self.device_time(now)
                 if dev >= next_poll:
-                    next_poll = min(b.group.poll(dev) for b in self.buses)
+                    next_poll = self._next_poll(dev)
                     self._idle(now)
         return self.stats
 
@@ -377,13 +483,19 @@ class Emulator:
             self.handle(eb, msg, now)
         dev = self.device_time(now)
         if dev >= next_poll:
-            next_poll = min(b.group.poll(dev) for b in self.buses)
+            next_poll = self._next_poll(dev)
             self._idle(now)
         return next_poll
 
     def _idle(self, now: float) -> None:
         """After the drives' timers ran: a realtime arm keeps moving (or is braked) with no frames."""
-        if self.clock == "realtime":
+        if self._mit_realtime:
+            if now < self._mit_catch_up_at:  # a command round may be under way: no integrating in it
+                return
+            self._mit_catch_up_at = now + MIT_CATCH_UP_S
+            self._flush_spans()
+            self._advance_realtime(now)
+        elif self.clock == "realtime":
             self._advance_realtime(now)
         else:
             self._update_brakes()
@@ -420,6 +532,13 @@ def _selectable(buses: Sequence[EmulatedBus]) -> list[int] | None:
             return None
         fds.append(fd)
     return fds
+
+
+def _is_special(msg: can.Message) -> bool:
+    """An MIT special frame (enter/exit motor mode, set zero, clear error: FF x7 then Fx), or
+    anything but a plain command: it may enable or disable a drive, so the arm is made exact first."""
+    data = msg.data
+    return len(data) != 8 or data[:7] == b"\xff\xff\xff\xff\xff\xff\xff"
 
 
 def _uses_sync(eb: EmulatedBus) -> bool:

@@ -1,0 +1,91 @@
+"""The MIT demo configs end to end (real hub, plant and controller processes, recordings read back).
+
+- lockstep: the arm tracks. Nothing caught configs/arm3dof_mit.toml when its gear ratio made
+  the AK80-9's reply ranges clamp the joint readings (±1.25 rad, ±5 rad/s at the joint):
+  this does.
+- realtime, with late replies forced by the hub (delay spikes on the wire): every reply the
+  loop reads answers the command of the cycle before, so a late reply costs held cycles, not
+  a period of delay for the rest of the run (the VELOCITY_LIMIT stop of the realtime demo).
+
+Each reply of the emulated motors reports the torque the motor applies, i.e. the command it
+answers: the recording's tau_meas at cycle k is tau_cmd at cycle k - 1, code for code.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.mit.codec import T_BITS, float_to_uint
+from drivers.mit.drive import MitBus
+from hil.buses import group_joints, mit_motors
+from hil.config import load_config
+from hil.readback import read_recording
+from tests.conftest import CONFIGS, REPO
+
+#: steady state starts at the scenario's steady_after_s (2 s): 2 s of it
+LOCKSTEP_S = 4.0
+#: the demo's own tracking is ~1-3 mrad rms in steady state; the broken gear ratio gave ~0.1-1 rad
+RMS_ERR_SS_MAX = 0.01
+
+
+def demo(tmp_path: Path, config: Path, duration: float, *extra: str, clock: str = "lockstep") -> dict:
+    summary = tmp_path / "demo.json"
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--config", str(config), "--clock", clock,
+                           "--duration", str(duration), "--out", str(tmp_path / "run"), "--json", str(summary),
+                           "--zenoh-listen", "tcp/127.0.0.1:0", *extra],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert summary.exists(), proc.stderr[-3000:]
+    return json.loads(summary.read_text())
+
+
+def answered_commands(result: dict, config: Path, lags: tuple[int, ...]) -> np.ndarray:
+    """Per cycle with fresh feedback (from the ninth on): does every joint's reply answer the
+    command of one of the cycles `lags` before, code for code? (The emulated motors answer with
+    the torque they apply: the command's torque code, decoded as the host decodes replies.)"""
+    cycles = read_recording(result["recording"]).cycles
+    motors = mit_motors(group_joints(load_config(config))[0])
+
+    def echo(tau: float, m) -> float:
+        r = m.ranges
+        code = float_to_uint(min(max(m.motor_torque(tau), r.t_min), r.t_max), r.t_min, r.t_max, T_BITS)
+        return MitBus._joint_tables(m)[2][code]
+
+    sent = np.array([[echo(float(t), m) for t, m in zip(row, motors)] for row in cycles["tau_cmd"]])
+    meas, first = cycles["tau_meas"], max(lags) + 8
+    ok = np.zeros(meas.shape, dtype=bool)
+    for lag in lags:
+        ok[first:] |= meas[first:] == sent[first - lag: sent.shape[0] - lag]
+    fresh = cycles["missing"][first:] == 0
+    return np.all(ok[first:], axis=1)[fresh]
+
+
+@pytest.mark.parametrize("config", ["arm3dof_mit.toml", "arm3dof_mit_fd.toml"])
+def test_mit_lockstep_demo_tracks(tmp_path: Path, config: str) -> None:
+    path = CONFIGS / config
+    result = demo(tmp_path, path, LOCKSTEP_S)
+    assert result["exit_code"] == 0, (result["stop_reason"], result["stop_detail"])
+    assert result["loop"]["missing_frames"] == 0
+    rms = {j["name"]: j["rms_err_ss"] for j in result["joints"]}
+    assert all(np.isfinite(v) and v < RMS_ERR_SS_MAX for v in rms.values()), rms
+    assert np.all(answered_commands(result, path, (1,)))
+
+
+def test_mit_realtime_late_replies_cost_held_cycles_not_delay(tmp_path: Path) -> None:
+    """Realtime at 1 kHz; the hub holds the wire for 4 ms before ~0.3 % of the frames, so
+    replies come after their cycle's deadline, again and again."""
+    path = CONFIGS / "arm3dof_mit.toml"
+    result = demo(tmp_path, path, 3.0, "--fault", "delay:0.003,0.004", "--fault", "seed:7", clock="realtime")
+    assert result["bus"]["injected"]["can0"]["delay_spikes"] > 0, result["bus"]["injected"]
+    assert result["loop"]["missing_frames"] > 0  # the spikes did make replies late
+    # a late reply may make a cycle's feedback the answer to the command before last (the answer
+    # to the last one had not come by the deadline); older only now and then, never for good.
+    # Before the fix each late reply put every later reply one more command behind: the share
+    # below fell towards 0 (0.04 measured) and the arm hit the velocity limit.
+    matched = answered_commands(result, path, (1, 2))
+    assert matched.mean() > 0.95, matched.mean()
+    assert result["stop_reason"] == "NONE", (result["stop_reason"], result["stop_detail"])
