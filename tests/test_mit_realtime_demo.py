@@ -22,7 +22,7 @@ import pytest
 
 from drivers.mit.codec import T_BITS, float_to_uint
 from drivers.mit.drive import MitBus
-from hil.buses import group_joints, mit_motors
+from hil.buses import command_lag, group_joints, mit_motors
 from hil.config import load_config
 from hil.readback import read_recording
 from tests.conftest import CONFIGS, REPO
@@ -45,10 +45,14 @@ def demo(tmp_path: Path, config: Path, duration: float, *extra: str, clock: str 
 
 def answered_commands(result: dict, config: Path, lags: tuple[int, ...]) -> np.ndarray:
     """Per cycle with fresh feedback (from the ninth on): does every joint's reply answer the
-    command of one of the cycles `lags` before, code for code? (The emulated motors answer with
-    the torque they apply: the command's torque code, decoded as the host decodes replies.)"""
+    command frames of one of the cycles `lags` before, code for code? (The emulated motors
+    answer with the torque they apply: the command's torque code, decoded as the host decodes
+    replies.) Under the overlapped schedule a cycle's frames carry the previous cycle's
+    tau_cmd: one cycle more between a reply and the tau_cmd it echoes."""
+    cfg = load_config(config)
+    lags = tuple(lag + command_lag("mit", cfg.controller.io_schedule) for lag in lags)
     cycles = read_recording(result["recording"]).cycles
-    motors = mit_motors(group_joints(load_config(config))[0])
+    motors = mit_motors(group_joints(cfg)[0])
 
     def echo(tau: float, m) -> float:
         r = m.ranges
