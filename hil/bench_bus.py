@@ -104,10 +104,13 @@ SCHEDULES = ("sequential", "overlapped")
 
 
 def trial(config: str, root: Path, rate: float, *, duration_s: float, priority: int, cpu: int | None,
-          tag: str, schedule: str = "sequential") -> dict[str, Any]:
-    # the paper's ismc: at low rates ismc_plus's softer layer lets the scenario's initial-error
-    # transient exceed the 10 rad/s velocity limit (VELOCITY_LIMIT would end the trial, not the bus)
-    variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate, controller=BENCH_CONTROLLER,
+          tag: str, schedule: str = "sequential", controller: str | None = BENCH_CONTROLLER) -> dict[str, Any]:
+    """One run at ``rate``; ``controller`` None keeps the config's (the rate search uses the
+    paper's ismc: at low rates ismc_plus's softer layer lets the scenario's initial-error
+    transient exceed the 10 rad/s velocity limit, and VELOCITY_LIMIT would end the trial, not
+    the bus; the 6-DOF run at 1 kHz uses its config's ismc_plus, since ismc's light wrist
+    chatters with the overlapped schedule's two periods of delay)."""
+    variant = config_variant(config, root, name=f"{tag}_{rate:.0f}", rate_hz=rate, controller=controller,
                              io_schedule=schedule)
     loop = one_run(variant, root / f"{tag}-{rate:.0f}", duration_s=duration_s, rate_hz=rate, priority=priority,
                    cpu=cpu, with_cyclictest=Cyclictest.available(), every_cpu=True)
@@ -189,7 +192,7 @@ def bench_bus(*, cases: tuple[str, ...] = tuple(CASES), duration_s: float = 3.0,
         for schedule in schedules:
             log(f"6-DOF over two buses at 1 kHz, {schedule} ({config}, {two_bus_duration_s:g} s)")
             t = trial(config, root, 1000.0, duration_s=two_bus_duration_s, priority=priority, cpu=cpu,
-                      tag=f"arm6dof-{schedule}", schedule=schedule)
+                      tag=f"arm6dof-{schedule}", schedule=schedule, controller=None)
             report["two_bus_1khz"]["schedules"][schedule] = t
             log(f"    sustained {t['sustained']}: missed {t['missed']}/{t['cycles']}, missing frames "
                 f"{t['missing_frames']}, late p99 {t['late_us']['p99']} µs, compute p50 {t['compute_us']['p50']} µs")
