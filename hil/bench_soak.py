@@ -240,7 +240,7 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
     sampler = holder["sampler"]
     summary_path = out / "controller.json"
     if not summary_path.exists():
-        raise SoakError(f"the controller exited with code {code} without a summary (see {logs / 'controller.log'})")
+        raise SoakError(f"the controller exited with code {code} without a summary (see {out / 'logs' / 'controller.log'})")
     summary = json.loads(summary_path.read_text())
     recording = summary.get("recording")
     if not recording or not Path(recording).exists():

@@ -12,7 +12,6 @@ import pytest
 import _analytic2dof as ana
 from controller.base import Measurement, Reference
 from controller.errors import ParameterError
-from controller.ismc import ISMC, ISMCParams
 from controller.metrics import METRIC_KEYS, compute_metrics
 from controller.model import RobotModel
 from controller.registry import CONTROLLERS, allowed_keys, make_controller, params_dict

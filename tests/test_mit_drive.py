@@ -13,7 +13,7 @@ import pytest
 
 from drivers.base import DriveLifecycle
 from drivers.errors import DriveError, DriveTimeoutError
-from drivers.mit import MitBus, MitMotor, MitRanges, MitSpecial, ReplyFlavour, encode_command, model, special_frame
+from drivers.mit import MitBus, MitMotor, MitSpecial, ReplyFlavour, encode_command, model, special_frame
 from virtual_bus.mit_device import MitDeviceGroup
 
 WAIT = 2.0  # generous timeout for every hand-off between threads (never a sleep)

@@ -25,7 +25,6 @@ from drivers.mit.codec import (
     T_BITS,
     V_BITS,
     FieldCodec,
-    MitRanges,
     ReplyFlavour,
     classify,
     decode_command,

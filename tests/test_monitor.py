@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from hil.monitor import Monitor, MonitorError, MonitorState, parse_key, render, snapshot_once, wait_snapshot
+from hil.monitor import Monitor, MonitorError, MonitorState, parse_key, render, snapshot_once
 from hil.telemetry import TelemetryPublisher
 from hil.zenoh_config import make_zenoh_config
 

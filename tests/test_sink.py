@@ -19,7 +19,6 @@ import zenoh
 from hil import keys
 from hil.errors import HilError, RecordingError
 from hil.readback import read_recording
-from hil.record import FRAME_DTYPE
 from hil.recording import McapRecorder
 from hil.ring import SpscRing
 from hil.sink import SINK_EVENT_NAME, RecorderSpec, RecordSink, TelemetrySpec
