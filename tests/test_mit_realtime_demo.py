@@ -93,3 +93,15 @@ def test_mit_realtime_late_replies_cost_held_cycles_not_delay(tmp_path: Path) ->
     matched = answered_commands(result, path, (1, 2))
     assert matched.mean() > 0.95, matched.mean()
     assert result["stop_reason"] == "NONE", (result["stop_reason"], result["stop_detail"])
+
+
+def test_a_faulted_ak_motor_that_reports_no_error_stops_the_arm(tmp_path: Path) -> None:
+    """CubeMars 6-byte replies carry no error code: a faulted AK motor just answers with 0 N·m.
+    The host sees it apply none of the torque it is sent and stops on DRIVE_FAULT, naming it
+    (before, the run went on to its end with joint2 limp)."""
+    result = demo(tmp_path, CONFIGS / "arm3dof_mit.toml", 2.0, "--fault", "drive_fault:joint2,1.0")
+    assert result["exit_code"] == 14, (result["stop_reason"], result["stop_detail"])  # StopReason.DRIVE_FAULT
+    assert "joint2" in result["stop_detail"] and "not producing torque" in result["stop_detail"], result["stop_detail"]
+    cycles = read_recording(result["recording"]).cycles
+    stopped_at = float(cycles["t"][-1])
+    assert 1.0 < stopped_at < 1.0 + 0.2, stopped_at  # within LIMP_REPLIES cycles and a drive check

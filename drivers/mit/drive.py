@@ -79,6 +79,13 @@ LOST_AFTER_S = 0.01
 #: counted (extra["tx_errors"]), not waited out: the loop's deadline matters more.
 CYCLIC_SEND_TIMEOUT = 0.001
 
+#: A motor that answers but applies no torque (a CubeMars 6-byte reply carries no error code, so
+#: a faulted AK motor just reports 0 N·m): faulted after this many replies in a row that report
+#: less than LIMP_RATIO of a command of at least LIMP_FLOOR of the motor's torque range.
+LIMP_REPLIES = 50
+LIMP_RATIO = 0.1
+LIMP_FLOOR = 0.05
+
 
 class MitBus:
     """MIT motors on one python-can bus (host side); implements drivers.base.CyclicBus.
@@ -138,6 +145,12 @@ class MitBus:
         self._irregular = False  # stale flags or short counts set at a deadline: to clear at a clean one
         self._unsent = [False] * n  # per motor: its last command could not be sent
         self._any_unsent = False
+        # per motor: the last commanded torque (joint side), the floor below which a command is
+        # too small to judge, and replies in a row that reported (almost) none of it
+        self._cmd = [0.0] * n
+        self._to_joint = [m.direction * m.gear_ratio for m in self.motors]
+        self._limp_floor = [LIMP_FLOOR * max(-m.ranges.t_min, m.ranges.t_max) * m.gear_ratio for m in self.motors]
+        self._limp = [0] * n
         self._status = [DriveStatus(joint=m.name, node_id=m.motor_id) for m in self.motors]
         self._engaged = False  # some motor may be in motor mode: stop() must exit it
         self._active = False  # start() completed: torque commands accepted
@@ -240,8 +253,15 @@ class MitBus:
         b4 = data[4]
         self._q[i] = q_tab[(data[1] << 8) | data[2]]
         self._dq[i] = dq_tab[(data[3] << 4) | (b4 >> 4)]
-        self._tau[i] = tau_tab[((b4 & 0xF) << 8) | data[5]]
+        tau = self._tau[i] = tau_tab[((b4 & 0xF) << 8) | data[5]]
         self._heard[i] = True
+        cmd = self._cmd[i]
+        if abs(cmd) >= self._limp_floor[i] and abs(tau) < LIMP_RATIO * abs(cmd):
+            self._limp[i] += 1
+            if self._limp[i] == LIMP_REPLIES:
+                self._limp_fault(i, tau, cmd)
+        else:
+            self._limp[i] = 0
         owed = self._owed[i]
         if owed:
             self._owed[i] = owed - 1
@@ -269,6 +289,17 @@ class MitBus:
             st.fault_text = reply_error_text(error, self.reply_flavour)
             st.lifecycle = DriveLifecycle.FAULT
             st.state = "FAULT"
+
+    def _limp_fault(self, i: int, tau: float, cmd: float) -> None:
+        """The motor answers but does not produce the torque it is sent: a drive fault."""
+        st = self._status[i]
+        if st.fault:
+            return
+        st.fault = True
+        st.fault_text = (f"reports {tau:.2f} N·m against {cmd:.2f} N·m commanded for {LIMP_REPLIES} replies in a "
+                         f"row: not producing torque (faulted or unpowered; its replies carry no error code)")
+        st.lifecycle = DriveLifecycle.FAULT
+        st.state = "FAULT"
 
     def _expect_reply(self, i: int) -> None:
         if not self._owed[i]:
@@ -384,6 +415,8 @@ class MitBus:
                 self._send(self._message(m, special_frame(MitSpecial.CLEAR_ERROR)), cyclic=False)
         for st in self._status:
             st.fault, st.fault_text, st.last_error_code = False, "", 0
+        self._cmd = [0.0] * len(self.motors)
+        self._limp = [0] * len(self.motors)
         self._special_round(MitSpecial.ENTER_MOTOR_MODE, deadline, timeout)
         if self.set_zero_on_start:
             self._special_round(MitSpecial.SET_ZERO, deadline, timeout)
@@ -469,6 +502,7 @@ class MitBus:
                 t = t_max
                 extra["torque_clamped"] += 1
             code = enc.encode(t)  # float_to_uint(t, t_min, t_max, T_BITS)
+            self._cmd[i] = t * self._to_joint[i]
             if send(Message(arbitration_id=m.motor_id, data=head + bytes((nibble | (code >> 8), code & 0xFF)),
                             is_extended_id=False, is_fd=fd, bitrate_switch=fd), cyclic=True):
                 if not owed[i]:  # _expect_reply
