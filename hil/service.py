@@ -181,6 +181,8 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
         # enabled: from their enable on, the drives' RPDO deadline runs and the loop must cycle
         warnings = prepare_realtime(priority=opts.realtime_priority, cpu=opts.cpu, lock_memory=opts.lock_memory) \
             if opts.clock == "realtime" else []
+        if opts.clock == "realtime" and opts.cpu is not None and (w := sink.keep_off_cpu(opts.cpu)) is not None:
+            warnings.append(w)
         for w in warnings:
             sink.submit_event("warning", "realtime", w, time.time_ns())
         loop = ControlLoop(buses=cyclic, joint_map=JointMap(tuple(g.indices for g in groups)), controller=controller,

@@ -435,6 +435,24 @@ class RecordSink:
             self.close(raise_errors=False)  # no child or shared memory left behind
             raise
 
+    def keep_off_cpu(self, cpu: int) -> str | None:
+        """Keep the consumer process (MCAP writer, Zenoh) off the loop's CPU, so it neither
+        competes with the loop nor evicts its caches while the loop sleeps; a warning if it
+        cannot (thread mode, one CPU, not permitted)."""
+        if self.mode == "thread":
+            return None
+        if self._process is None:
+            return "record sink not started"
+        others = set(range(os.cpu_count() or 1))
+        others.discard(cpu)
+        if not others:
+            return f"no CPU but {cpu} for the record sink"
+        try:
+            os.sched_setaffinity(self._process.pid, others)
+        except OSError as err:
+            return f"cannot move the record sink off CPU {cpu}: {err}"
+        return None
+
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
             self._drainer.drain()

@@ -235,3 +235,24 @@ def test_sigkilled_loop_process_still_gets_a_complete_recording(tmp_path):
     assert n >= submitted and back.seq.tolist() == list(range(n))
     assert np.array_equal(back.cycles, make_cycles(n, 3))
     assert any("disappeared" in e["message"] for e in back.events)
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two CPUs: one for the loop, one for the sink")
+def test_process_sink_keeps_off_the_loops_cpu(tmp_path):
+    """The loop pins itself to one CPU; the MCAP/Zenoh process must not run there (it would
+    evict the loop's caches while the loop sleeps: measured +31 % on the loop's p99 work)."""
+    spec = RecorderSpec(str(tmp_path / "k.mcap"), robot="arm", joint_names=JOINTS, bus_names=("can0",), metadata={})
+    sink = RecordSink(len(JOINTS), recorder=spec, mode="process", period_s=0.002)
+    try:
+        loop_cpu = max(os.sched_getaffinity(0))
+        assert sink.keep_off_cpu(loop_cpu) is None
+        allowed = os.sched_getaffinity(sink._process.pid)
+        assert loop_cpu not in allowed and allowed
+    finally:
+        sink.close()
+    thread = RecordSink(len(JOINTS), recorder=McapRecorder(tmp_path / "t.mcap", robot="arm", joint_names=JOINTS),
+                        mode="thread")
+    try:
+        assert thread.keep_off_cpu(0) is None  # a thread shares the loop's process: nothing to move
+    finally:
+        thread.close()
