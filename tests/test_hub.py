@@ -429,7 +429,9 @@ def test_frame_kinds_are_judged_alike_from_the_cache(sock: str, buses: list[HubB
 def test_receiver_gone_while_the_hub_spins_to_the_end_of_frame(sock: str, buses: list[HubBus]) -> None:
     """A frame completed in the hub's final spin (no socket looked at meanwhile) to a receiver
     that closed during it: the receiver is dropped and the hub carries on."""
-    with Hub(sock, bitrate=5_000, spin_s=0.1) as hub:  # a 22 ms frame, spun through entirely
+    # a ~100 ms frame, spun through entirely: long enough that this thread sees it in flight
+    # even when the machine is busy (at 5 kbit/s, 22 ms, it once went by unseen)
+    with Hub(sock, bitrate=1_000, spin_s=0.5) as hub:
         tx, mon = open_bus(buses, sock), open_bus(buses, sock)
         gone = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         gone.connect(sock)
