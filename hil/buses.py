@@ -96,13 +96,13 @@ def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any, *, io_sch
 
     CiA 402 under the sequential schedule runs pipelined (SYNC right after the commands, its
     TPDOs read at the next cycle's start); under the overlapped one the SYNC opens the cycle
-    and the TPDOs read are the previous SYNC's (sync_ahead).
+    and the TPDOs read are the previous SYNC's (drivers.cia402.drive.SYNC_MODES).
     """
     if group.protocol == "cia402":
         from drivers.cia402.drive import Cia402Bus
 
         return Cia402Bus(bus, cia402_joints(group), name=group.bus.name, frame_sink=frame_sink,
-                         pipelined=io_schedule == "sequential", sync_ahead=io_schedule == "overlapped")
+                         sync="ahead" if io_schedule == "overlapped" else "after_commands")
     from drivers.mit.drive import MitBus
 
     return MitBus(bus, mit_motors(group), name=group.bus.name, frame_sink=frame_sink, fd=group.bus.fd,

@@ -101,6 +101,18 @@ class _HostNetwork(canopen.Network):
         raise DriveError("Cia402Bus paces every frame itself; canopen periodic tasks are not used")
 
 
+#: When the host sends SYNC (Cia402Bus ``sync``). "in_cycle": begin_cycle sends it and collect
+#: waits for its TPDOs. "after_commands" (pipelined, the sequential I/O schedule): SYNC goes out
+#: right after the commands, so the drives' answers travel while the host sleeps and are read at
+#: the next cycle's start (the state is one period old, the torque is applied one period sooner:
+#: the same sample-to-actuation delay, without waiting ≥ 400 µs of wire time inside every
+#: cycle). "ahead" (the overlapped schedule): SYNC opens every cycle, and the feedback read is
+#: the answer to the previous cycle's SYNC, which travelled during the last period; the commands
+#: go out after the compute and are latched until the next SYNC, so the wire carries SYNC, TPDOs
+#: and RPDOs back to back while the host computes, at one period more from sample to actuation.
+SYNC_MODES = ("in_cycle", "after_commands", "ahead")
+
+
 class Cia402Bus:
     """CiA 402 CST drives on one CAN bus, run cyclically by the host loop (drivers.base.CyclicBus)."""
 
@@ -120,8 +132,7 @@ class Cia402Bus:
         sdo_timeout: float = 0.2,
         heartbeat_ms: int = 100,
         master_node_id: int = 127,
-        pipelined: bool = False,
-        sync_ahead: bool = False,
+        sync: str = "in_cycle",
     ) -> None:
         self._joints = tuple(joints)
         check_joints(self._joints)
@@ -142,19 +153,10 @@ class Cia402Bus:
         self._sink = frame_sink
         self._sdo_timeout = sdo_timeout
         self._heartbeat_ms = heartbeat_ms
-        # pipelined: SYNC goes out right after the commands, so the drives' answers travel while
-        # the host sleeps and are read at the next cycle's start (the state is one period old,
-        # the torque is applied one period sooner: the same sample-to-actuation delay, without
-        # waiting ≥ 400 µs of wire time inside every cycle)
-        self._pipelined = pipelined
-        # sync_ahead (the overlapped I/O schedule): SYNC opens every cycle, and the feedback read
-        # is the answer to the previous cycle's SYNC, which travelled during the last period; the
-        # commands go out after the compute and are latched until the next SYNC. The wire then
-        # carries SYNC, TPDOs and RPDOs back to back while the host computes, at one period more
-        # from sample to actuation.
-        if pipelined and sync_ahead:
-            raise ConfigurationError(f"bus {name}: pipelined and sync_ahead are exclusive")
-        self._sync_ahead = sync_ahead
+        if sync not in SYNC_MODES:
+            raise ConfigurationError(f"bus {name}: sync must be one of {', '.join(SYNC_MODES)}, got {sync!r}")
+        self._pipelined = sync == "after_commands"  # see SYNC_MODES
+        self._sync_ahead = sync == "ahead"
         self._master_id = master_node_id
         self._eds = str(Path(eds_path) if eds_path is not None else DEFAULT_EDS_PATH)
         self._network = _HostNetwork(self)
@@ -492,7 +494,7 @@ class Cia402Bus:
     def begin_cycle(self) -> None:
         """Send SYNC (pipelined: it went out with the last commands); late frames are taken first.
 
-        sync_ahead: the answers to the last SYNC that are in are this cycle's feedback; then SYNC.
+        sync "ahead": the answers to the last SYNC that are in are this cycle's feedback; then SYNC.
         """
         if self._pipelined:
             self._maybe_heartbeat()
@@ -523,7 +525,7 @@ class Cia402Bus:
     def collect(self, deadline: float) -> int:
         """Receive until every joint's TPDO1 of this cycle arrived or the deadline; count missing.
 
-        sync_ahead: a joint whose answer to the previous SYNC was lost may take its answer to
+        sync "ahead": a joint whose answer to the previous SYNC was lost may take its answer to
         this cycle's SYNC here (newer); its next cycle then waits for the one after.
         """
         bus = self._bus
