@@ -34,6 +34,8 @@ from typing import Any, Callable, Sequence
 import can
 import numpy as np
 
+from drivers.errors import ProtocolDecodeError
+from drivers.mit.codec import classify
 from virtual_bus.arm import ArmPlant
 from virtual_bus.bus import HubBus
 from virtual_bus.errors import VirtualBusError
@@ -535,10 +537,13 @@ def _selectable(buses: Sequence[EmulatedBus]) -> list[int] | None:
 
 
 def _is_special(msg: can.Message) -> bool:
-    """An MIT special frame (enter/exit motor mode, set zero, clear error: FF x7 then Fx), or
-    anything but a plain command: it may enable or disable a drive, so the arm is made exact first."""
-    data = msg.data
-    return len(data) != 8 or data[:7] == b"\xff\xff\xff\xff\xff\xff\xff"
+    """An MIT special frame (enter/exit motor mode, set zero, clear error), or anything but a
+    plain command (drivers.mit.codec.classify, as the motor decides): it may enable or disable a
+    drive, so the arm is made exact first."""
+    try:
+        return classify(msg.data, can_id=msg.arbitration_id) is not None
+    except ProtocolDecodeError:
+        return True
 
 
 def _uses_sync(eb: EmulatedBus) -> bool:
