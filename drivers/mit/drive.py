@@ -282,24 +282,21 @@ class MitBus:
             error = data[7]
         else:
             return
-        st = self._status[i]
-        st.last_error_code = error
+        self._status[i].last_error_code = error
         if reply_error_is_fault(error, self.reply_flavour):
-            st.fault = True
-            st.fault_text = reply_error_text(error, self.reply_flavour)
-            st.lifecycle = DriveLifecycle.FAULT
-            st.state = "FAULT"
+            self._mark_fault(i, reply_error_text(error, self.reply_flavour))
+
+    def _mark_fault(self, i: int, text: str) -> None:
+        st = self._status[i]
+        st.fault, st.fault_text = True, text
+        st.lifecycle = DriveLifecycle.FAULT
+        st.state = "FAULT"
 
     def _limp_fault(self, i: int, tau: float, cmd: float) -> None:
         """The motor answers but does not produce the torque it is sent: a drive fault."""
-        st = self._status[i]
-        if st.fault:
-            return
-        st.fault = True
-        st.fault_text = (f"reports {tau:.2f} N·m against {cmd:.2f} N·m commanded for {LIMP_REPLIES} replies in a "
-                         f"row: not producing torque (faulted or unpowered; its replies carry no error code)")
-        st.lifecycle = DriveLifecycle.FAULT
-        st.state = "FAULT"
+        if not self._status[i].fault:
+            self._mark_fault(i, f"reports {tau:.2f} N·m against {cmd:.2f} N·m commanded for {LIMP_REPLIES} replies "
+                                f"in a row: not producing torque (faulted or unpowered; its replies carry no error code)")
 
     def _expect_reply(self, i: int) -> None:
         if not self._owed[i]:
@@ -319,6 +316,8 @@ class MitBus:
         self._irregular = False
         self._unsent = [False] * n
         self._any_unsent = False
+        self._cmd = [0.0] * n
+        self._limp = [0] * n
 
     def _settle(self) -> int:
         """At the deadline: forget the written-off replies that did not come; how many motors
@@ -415,8 +414,6 @@ class MitBus:
                 self._send(self._message(m, special_frame(MitSpecial.CLEAR_ERROR)), cyclic=False)
         for st in self._status:
             st.fault, st.fault_text, st.last_error_code = False, "", 0
-        self._cmd = [0.0] * len(self.motors)
-        self._limp = [0] * len(self.motors)
         self._special_round(MitSpecial.ENTER_MOTOR_MODE, deadline, timeout)
         if self.set_zero_on_start:
             self._special_round(MitSpecial.SET_ZERO, deadline, timeout)
