@@ -87,9 +87,9 @@ class ISMCPlusParams:
 
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen init)
-        if isinstance(self.delay_periods, bool) or not isinstance(self.delay_periods, (int, float)) \
-                or self.delay_periods != int(self.delay_periods) or not 1 <= self.delay_periods <= 10:
-            raise ParameterError(f"delay_periods must be an integer 1..10, got {self.delay_periods!r}")
+        d = self.delay_periods  # an int, or an integral float (as the recorded parameters carry it)
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or d not in range(1, 11):
+            raise ParameterError(f"delay_periods must be an integer 1..10, got {d!r}")
         put("delay_periods", int(self.delay_periods))
         resolve_ismc_gains(self)
         put("omega_s", None if self.omega_s is None else vector("omega_s", self.omega_s, gt=0.0))

@@ -64,6 +64,18 @@ def allowed_keys(name: str) -> tuple[str, ...]:
     return _spec(name).allowed
 
 
+def with_loop_delay(name: str, params: Mapping[str, Override], delay_periods: int) -> dict[str, Override]:
+    """``params`` plus the loop's delay from sample to actuation, for a controller that takes
+    ``delay_periods`` (ismc_plus sizes its default bandwidth by it) and was not given one.
+
+    :raises ParameterError: unknown controller name (listing the known ones).
+    """
+    out = dict(params)
+    if "delay_periods" not in out and "delay_periods" in allowed_keys(name):
+        out["delay_periods"] = delay_periods
+    return out
+
+
 def _spec(name: str) -> ControllerSpec:
     try:
         return CONTROLLERS[name]

@@ -182,8 +182,13 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
     inherited = scenario.controller_params if name == scenario.controller else {}
     params = {**inherited, **ctrl_t.table("params").data}
     schedule = ctrl_t.string("io_schedule", "sequential", choices=IO_SCHEDULES)
-    if "delay_periods" not in params and _takes(name, "delay_periods"):
-        params["delay_periods"] = LOOP_DELAY_PERIODS[schedule]
+    from controller.errors import ParameterError
+    from controller.registry import with_loop_delay
+
+    try:
+        params = with_loop_delay(name, params, LOOP_DELAY_PERIODS[schedule])
+    except ParameterError:
+        pass  # an unknown name is reported where the controller is built, with the known ones
     controller = ControllerConfig(
         name=name,
         rate_hz=ctrl_t.number("rate_hz", scenario.rate_hz, lo=1.0, hi=20000.0),
@@ -299,18 +304,6 @@ def _check_mit_ranges(t: Table, j: JointConfig) -> None:
     if j.torque_limit > t_max:
         raise t.error("torque_limit", f"{j.torque_limit:g} N·m is more than a {j.motor_model} can command through "
                       f"gear_ratio {g:g}: {t_max:.4g} N·m")
-
-
-def _takes(controller: str, key: str) -> bool:
-    """Does the named controller take this parameter? (An unknown name is reported where the
-    controller is built, with the list of known ones.)"""
-    from controller.errors import ParameterError
-    from controller.registry import allowed_keys
-
-    try:
-        return key in allowed_keys(controller)
-    except ParameterError:
-        return False
 
 
 def _endpoints(t: Table, key: str, default: list[str]) -> list[str]:

@@ -23,7 +23,7 @@ import numpy as np
 from controller.base import Measurement
 from controller.errors import ControllerError
 from controller.model import RobotModel
-from controller.registry import allowed_keys, make_controller, params_dict
+from controller.registry import make_controller, params_dict, with_loop_delay
 from hil.errors import HilError
 from hil.plant_main import build_plant, scenario_reference
 from hil.scenario import Scenario, load_scenario
@@ -222,8 +222,10 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
     s = load_scenario(scenario) if isinstance(scenario, str) else scenario
     opts = options or SimOptions()
     name, params_in = controller_overrides(s, controller, overrides or {})
-    if "delay_periods" not in params_in and "delay_periods" in allowed_keys(name):
-        params_in["delay_periods"] = max(1, opts.delay_periods)  # as the HIL config sets it (hil.config)
+    try:
+        params_in = with_loop_delay(name, params_in, max(1, opts.delay_periods))  # as hil.config does
+    except ControllerError:
+        pass  # build_controller below names the unknown controller
     ctrl = build_controller(s, name, params_in)
     plant = build_plant(s)
     if opts.substep_s is not None:
