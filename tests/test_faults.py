@@ -199,7 +199,13 @@ def test_wire_faults_are_survived_and_recorded(tmp_path: Path, fault: str, injec
     schedule, counts what it saw, never crashes a decoder, and the recording is complete."""
     result = demo(tmp_path, 1.5, fault, "seed:3")
     assert result["bus"]["injected"]["can0"][injected] > 0, result["bus"]["injected"]
-    assert result["exit_code"] in (0, int(StopReason.VELOCITY_LIMIT), int(StopReason.POSITION_LIMIT)), result["stop_detail"]
+    safe = {0, int(StopReason.VELOCITY_LIMIT), int(StopReason.POSITION_LIMIT)}
+    if injected == "corrupted" and "left OPERATION ENABLED" in result["stop_detail"]:
+        # which frames the seeded injector hits depends on how the host's and the drives'
+        # frames interleave; a corrupted RPDO1 controlword (e.g. quick stop) makes its drive
+        # leave OPERATION ENABLED, and the loop stops on that: safe too (1 run in ~7 here)
+        safe.add(int(StopReason.DRIVE_FAULT))
+    assert result["exit_code"] in safe, result["stop_detail"]
     rec = read_recording(result["recording"])
     assert rec.complete and np.array_equal(rec.cycles["seq"], np.arange(rec.cycles.size))
     counters = result["bus"]["counters"]["can0"]
