@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import queue
 import threading
+import time
 
 import pytest
 import zenoh
@@ -128,15 +129,24 @@ def test_events_are_never_decimated_and_status_has_its_own_keys(sessions):
     tp = TelemetryPublisher(pub_s, "arm", JOINTS, decimation=1000, bus_names=["can0"])
     for i in range(20):
         tp.publish_event("warning" if i % 2 else LogLevel.ERROR, "hil.test", f"event {i}", 1000 + i)
-    tp.publish_status(stamp_ns=5, drives={"j2": {"state": "OPERATION_ENABLED", "statusword": 0x1237}},
-                      buses={"can0": {"load": 0.42, "tx": 10}})
     events, status = [], {}
-    while len(events) < 20 or len(status) < 2:
+    while len(events) < 20:  # reliable and BLOCK: every event arrives, in order
         key, payload = q.get(timeout=TIMEOUT)
         if key.endswith("/events"):
             events.append(payload)
-        else:
-            status[key] = payload
+    # Status is best effort with congestion control DROP, so a loaded machine may drop one put;
+    # the service republishes it every status period, and so does this test until both arrive.
+    deadline = time.monotonic() + TIMEOUT
+    while len(status) < 2:
+        assert time.monotonic() < deadline, f"status never arrived, got {sorted(status)}"
+        tp.publish_status(stamp_ns=5, drives={"j2": {"state": "OPERATION_ENABLED", "statusword": 0x1237}},
+                          buses={"can0": {"load": 0.42, "tx": 10}})
+        try:
+            while len(status) < 2:
+                key, payload = q.get(timeout=0.5)
+                status[key] = payload
+        except queue.Empty:
+            continue
     assert [e["message"] for e in events] == [f"event {i}" for i in range(20)]
     assert events[1]["level"] == 3 and events[1]["level_name"] == "WARNING" and events[0]["level"] == 4
     assert status["hil/@v1/arm/drive/j2"]["statusword"] == 0x1237
