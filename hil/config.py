@@ -90,6 +90,8 @@ class TelemetryConfig:
 class RecordingConfig:
     enabled: bool = True
     dir: str = "runs"
+    part_minutes: float = 60.0  # a new part file (run-001.mcap, ...) after this much run time; 0: never
+    part_mb: float = 1024.0  # ... or once a part reaches this size on disk; 0: no size limit
 
 
 @dataclass(frozen=True)
@@ -214,7 +216,9 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
     tel_t.finish()
 
     rec_t = root.table("recording")
-    recording = RecordingConfig(enabled=rec_t.boolean("enabled", True), dir=rec_t.string("dir", "runs"))
+    recording = RecordingConfig(enabled=rec_t.boolean("enabled", True), dir=rec_t.string("dir", "runs"),
+                                part_minutes=rec_t.number("part_minutes", 60.0, lo=0.0, hi=10080.0),
+                                part_mb=rec_t.number("part_mb", 1024.0, lo=0.0, hi=1048576.0))
     rec_t.finish()
 
     saf_t = root.table("safety")

@@ -302,9 +302,9 @@ class ProcessFaultInjector:
 
 def killed_summary(cfg: HilConfig, out: Path) -> dict[str, Any]:
     """What can be said of a controller killed -9: its recording, read up to the last chunk."""
-    from hil.readback import read_recording
+    from hil.readback import read_run
 
-    rec = read_recording(str(out / "run.mcap"))
+    rec = read_run(str(out / "run.mcap"))  # every part, the last one up to its last chunk
     c = rec.cycles
     late_us = c["late_ns"] / 1000.0 if c.size else np.zeros(1)
     return {
@@ -333,7 +333,7 @@ def _tail(child: Child) -> str:
 def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str, Any]) -> dict[str, Any]:
     """The --json object: per-joint metrics from the recording, loop, bus, recording, telemetry."""
     from controller.metrics import compute_metrics
-    from hil.readback import read_recording
+    from hil.readback import read_run
 
     joints: list[dict[str, Any]] = []
     recording = summary.get("recording")
@@ -342,7 +342,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
     if opts.duration_s < steady_after + 0.5:
         steady_after = opts.duration_s / 2
     metrics: dict[str, Any] = {}
-    rec = read_recording(recording) if recording and Path(recording).exists() else None
+    rec = read_run(recording) if recording and Path(recording).exists() else None
     if rec is not None and rec.cycles.size >= 2:
         c = rec.cycles
         metrics = compute_metrics(c["t"], c["e"], c["tau_cmd"], c["k"], steady_after_s=steady_after)
@@ -375,6 +375,9 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
                 "hub_load": hub_loads or None, "counters": bus.get("counters"),
                 "injected": hub_faults or None},
         "recording": recording,
+        "recording_parts": json.loads(rec.metadata["hil.recording.parts"]["paths"])
+        if rec is not None and "hil.recording.parts" in rec.metadata else [recording] if rec is not None else [],
+        "recording_cycles": int(rec.cycles.size) if rec is not None else 0,
         "telemetry": summary.get("telemetry"),
         "stop_reason": summary.get("stop_reason"),
         "stop_detail": summary.get("stop_detail"),
@@ -397,7 +400,9 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
                   f"p99 {lp['late_us_p99']:.0f} µs, max {lp['late_us_max']:.0f} µs · missed {lp['missed']} · "
                   f"missing frames {lp['missing_frames']} · compute p50 {lp['compute_us_p50']:.0f} µs")
     console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
-    console.print(f"record {result['recording']}")
+    parts = len(result.get("recording_parts") or ())
+    more = f" and {parts - 1} more part(s) (hil.recording_parts)" if parts > 1 else ""
+    console.print(f"record {result['recording']}{more}")
     if result.get("telemetry"):
         default = result.get("zenoh_listen") in (None, "tcp/127.0.0.1:7447")
         watch = "uv run hil monitor" + ("" if default else f" --connect {result['zenoh_listen']}")

@@ -196,3 +196,50 @@ def _events(messages: list[Message]) -> np.ndarray:
         d = json.loads(m.data)
         out[i] = (_stamp_ns(d["timestamp"]), d["level"], d["name"], d["message"])
     return out
+
+
+def read_run(path: str | os.PathLike[str]) -> Recording:
+    """Read a run from its first part through every ``next_part`` (hil.recording_parts), as one
+    Recording: cycles, frames and events concatenated, the first part's metadata with the last
+    part's end record. A run of one file reads exactly as :func:`read_recording`.
+
+    :raises RecordingError: as read_recording, or a part that the previous one names is missing.
+    """
+    from hil.recording_parts import next_part_of
+
+    parts = [read_recording(path)]
+    while (nxt := next_part_of(parts[-1].metadata.get("hil.recording.end"), parts[-1].path)) is not None:
+        if not os.path.exists(nxt):
+            raise RecordingError(f"{parts[-1].path} continues in {os.path.basename(nxt)}, which does not exist")
+        if len(parts) >= 100000:
+            raise RecordingError(f"{path}: more than 100000 parts (a loop of next_part links?)")
+        parts.append(read_recording(nxt))
+    if len(parts) == 1:
+        return parts[0]
+    first, last = parts[0], parts[-1]
+    for p in parts[1:]:
+        if p.joint_names != first.joint_names or p.bus_names != first.bus_names:
+            raise RecordingError(f"{p.path}: joints or buses differ from {first.path}: not a part of the same run")
+    seen: set[str] = set()
+    drives = []
+    for p in parts:  # every part restates the drives' last status: keep each status once
+        for d in p.drives:
+            key = json.dumps(d, sort_keys=True)
+            if key not in seen:
+                seen.add(key)
+                drives.append(d)
+    counts: dict[str, int] = {}
+    for p in parts:
+        for topic, n in p.message_counts.items():
+            counts[topic] = counts.get(topic, 0) + n
+    metadata = dict(first.metadata)
+    if "hil.recording.end" in last.metadata:
+        metadata["hil.recording.end"] = last.metadata["hil.recording.end"]
+    metadata["hil.recording.parts"] = {"paths": json.dumps([p.path for p in parts])}
+    return Recording(
+        path=first.path, complete=all(p.complete for p in parts), robot=first.robot,
+        joint_names=first.joint_names, bus_names=first.bus_names,
+        cycles=np.concatenate([p.cycles for p in parts]), frames=np.concatenate([p.frames for p in parts]),
+        events=np.concatenate([p.events for p in parts]), drives=drives, metadata=metadata,
+        message_counts=counts, partial_cycles=sum(p.partial_cycles for p in parts),
+        error="; ".join(f"{p.path}: {p.error}" for p in parts if p.error))

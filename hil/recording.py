@@ -286,6 +286,11 @@ class McapRecorder:
             raise RecordingError(f"{self.path}: cannot create the recording: {err}") from err
         self._atexit = _finish_at_exit(self)
 
+    @property
+    def bytes_written(self) -> int:
+        """Bytes in the file so far (finished chunks; the chunk being built is in memory)."""
+        return self._file.position
+
     # -- locking that tolerates a finish() from a signal handler in the writing thread
     def _enter(self) -> bool:
         if self.finished:

@@ -243,12 +243,17 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     from controller.registry import params_dict
     from hil.buses import command_lag, group_joints
     from hil.pacing import make_pacer
-    from hil.readback import read_recording
+    from hil.readback import read_run
+    from hil.recording_parts import PART_METADATA
     from hil.service import make_stale_hold, make_supervisor
     from hil.supervisor import FLAG_STOPPING, StopReason, controller_step
 
     path = os.fspath(path)
-    rec = read_recording(path)
+    rec = read_run(path)  # every part of the run, from this one on
+    part = rec.metadata.get(PART_METADATA)
+    if part is not None:  # the controller's state at a later part's start was never recorded
+        raise ReplayError(f"{path}: is part {part.get('index')} of a run; replay it from its first part, "
+                          f"{part.get('first_part')} (the parts are read in order from there)")
     meta = rec.metadata.get("hil.run")
     if meta is None or "controller" not in meta or "rate_hz" not in meta:
         raise ReplayError(f"{path}: no 'hil.run' metadata (controller, rate_hz, params): not a loop recording")

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from hil.errors import HilError
-from hil.readback import Recording, read_recording
+from hil.readback import Recording, read_run
 from hil.record import FRAME_FLAG_BRS, FRAME_FLAG_ERROR, FRAME_FLAG_EXTENDED, FRAME_FLAG_FD, FRAME_FLAG_REMOTE
 from hil.telemetry import LogLevel
 
@@ -198,7 +198,7 @@ def make_report(recording: str | os.PathLike[str], out_dir: str | os.PathLike[st
     """
     if bin_s <= 0:
         raise HilError(f"--bin: {bin_s} must be > 0 seconds")
-    rec = read_recording(recording)
+    rec = read_run(recording)  # a run split into parts is reported whole
     if len(rec.cycles) < 2:
         raise HilError(f"{rec.path}: only {len(rec.cycles)} complete cycle(s) recorded; nothing to report")
     out = Path(out_dir)

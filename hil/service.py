@@ -120,7 +120,9 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                 "params": json.dumps(params_dict(controller)),
                 "faults": json.dumps(list(opts.faults))}  # injected controller faults: replay needs them
     recorder = RecorderSpec(path=str(mcap_path), robot=cfg.robot, joint_names=cfg.joint_names,
-                            bus_names=tuple(b.name for b in cfg.buses), metadata=metadata) if cfg.recording.enabled else None
+                            bus_names=tuple(b.name for b in cfg.buses), metadata=metadata,
+                            part_s=60.0 * cfg.recording.part_minutes or None,
+                            part_bytes=int(cfg.recording.part_mb * 1024 * 1024) or None) if cfg.recording.enabled else None
     telemetry = None
     if cfg.telemetry.enabled:
         listen = tuple(opts.zenoh_listen) if opts.zenoh_listen is not None else tuple(cfg.telemetry.listen)

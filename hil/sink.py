@@ -89,13 +89,18 @@ class RecorderSpec:
     metadata: Mapping[str, object] = field(default_factory=dict)
     chunk_size: int | None = None
     max_chunk_ms: float = 100.0
+    part_s: float | None = None  # start a new part file after this much log time (hil.recording_parts)
+    part_bytes: int | None = None  # ... or once a part has this many bytes on disk
 
     def build(self):
         from hil.recording import McapRecorder
+        from hil.recording_parts import PartedRecorder
 
-        return McapRecorder(self.path, robot=self.robot, joint_names=self.joint_names,
-                            bus_names=self.bus_names, metadata=dict(self.metadata),
-                            chunk_size=self.chunk_size, max_chunk_ms=self.max_chunk_ms)
+        args = dict(robot=self.robot, joint_names=self.joint_names, bus_names=self.bus_names,
+                    metadata=dict(self.metadata), chunk_size=self.chunk_size, max_chunk_ms=self.max_chunk_ms)
+        if self.part_s or self.part_bytes:
+            return PartedRecorder(self.path, part_s=self.part_s, part_bytes=self.part_bytes, **args)
+        return McapRecorder(self.path, **args)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ def test_shipped_config_loads() -> None:
     assert [j.node_id for j in cfg.joints] == [1, 2, 3]
     assert cfg.scenario.n_joints == 3
     assert cfg.telemetry.listen == ("tcp/127.0.0.1:7447",)
+    assert (cfg.recording.part_minutes, cfg.recording.part_mb) == (60.0, 1024.0)  # long services stay bounded
 
 
 @pytest.mark.parametrize("old,new,field,words", [
@@ -47,6 +48,8 @@ def test_shipped_config_loads() -> None:
     ('name = "arm3dof"', 'name = "arm 3dof"', "robot.name", "Zenoh key chunk"),
     ('io_schedule = "overlapped"', 'io_schedule = "pipelined"', "controller.io_schedule", "sequential, overlapped"),
     ("rate_hz = 1000.0", "rate_hz = 1000.0\ncollect_window = 1.5", "controller.collect_window", "<= 1.0"),
+    ('dir = "runs"', 'dir = "runs"\npart_mb = -1', "recording.part_mb", ">= 0.0"),
+    ('dir = "runs"', 'dir = "runs"\npart_minutes = "hourly"', "recording.part_minutes", "number"),
 ])
 def test_bad_field_is_named(tmp_path: Path, old: str, new: str, field: str, words: str) -> None:
     assert old in BASE, old
