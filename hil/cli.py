@@ -88,7 +88,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
 
 
 def cmd_bus(args: argparse.Namespace) -> int:
-    from virtual_bus.hub import run_hub
+    from virtual_bus.hub_cli import run_hub
 
     return int(run_hub(args.hub_args) or 0)
 
@@ -169,7 +169,7 @@ def _extensions() -> list:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bus"]:  # the hub has its own argument parser: hand it everything after `bus`
-        from virtual_bus.hub import run_hub
+        from virtual_bus.hub_cli import run_hub
 
         return int(run_hub(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
