@@ -83,12 +83,14 @@ def memory_growth(samples: list[tuple[float, int]], warmup_s: float) -> dict[str
 
 
 def check_sequences(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Stream an MCAP recording: per cycle channel, are the sequences 0..N-1 without gaps?"""
+    """Stream an MCAP recording, every part of it (hil.recording_parts): per cycle channel, are
+    the sequences 0..N-1 without gaps?"""
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Footer, Message
+    from mcap.records import Channel, Footer, Message, Metadata
     from mcap.stream_reader import StreamReader
 
-    channels: dict[int, str] = {}
+    from hil.recording_parts import next_part_of
+
     expect = {topic: 0 for topic in CYCLE_TOPICS}
     gaps = {topic: 0 for topic in CYCLE_TOPICS}
     first_gap: dict[str, Any] = {}
@@ -96,41 +98,52 @@ def check_sequences(path: str | os.PathLike[str]) -> dict[str, Any]:
     frame_backwards = 0
     frame_last = 0
     frame_cycles_seen = 0  # distinct cycles that carried at least one frame
-    complete = False
+    complete = True
     error = ""
-    try:
-        with open(path, "rb") as f:
-            for record in StreamReader(f, validate_crcs=True).records:
-                if isinstance(record, Message):
-                    topic = channels.get(record.channel_id)
-                    seq = record.sequence
-                    if topic == FRAME_TOPIC:
-                        frame_count += 1
-                        if seq < frame_last:
-                            frame_backwards += 1
-                        elif seq > frame_last or frame_cycles_seen == 0:
-                            frame_cycles_seen += 1
-                            frame_last = seq
-                    elif topic in expect:
-                        if seq != expect[topic]:
-                            gaps[topic] += 1
-                            first_gap.setdefault(topic, {"expected": expect[topic], "got": seq})
-                        expect[topic] = seq + 1
-                elif isinstance(record, Channel):
-                    channels[record.id] = record.topic
-                elif isinstance(record, Footer):
-                    complete = True
-    except OSError as err:
-        raise SoakError(f"{path}: cannot read the recording: {err}") from err
-    except (McapError, ValueError, EOFError) as err:
-        error = f"{type(err).__name__}: {err}"
+    parts: list[str] = []
+    part: str | None = os.fspath(path)
+    while part is not None and not error:
+        parts.append(part)
+        channels: dict[int, str] = {}
+        next_part = None
+        footer = False
+        try:
+            with open(part, "rb") as f:
+                for record in StreamReader(f, validate_crcs=True).records:
+                    if isinstance(record, Message):
+                        topic = channels.get(record.channel_id)
+                        seq = record.sequence
+                        if topic == FRAME_TOPIC:
+                            frame_count += 1
+                            if seq < frame_last:
+                                frame_backwards += 1
+                            elif seq > frame_last or frame_cycles_seen == 0:
+                                frame_cycles_seen += 1
+                                frame_last = seq
+                        elif topic in expect:
+                            if seq != expect[topic]:
+                                gaps[topic] += 1
+                                first_gap.setdefault(topic, {"expected": expect[topic], "got": seq, "part": part})
+                            expect[topic] = seq + 1
+                    elif isinstance(record, Channel):
+                        channels[record.id] = record.topic
+                    elif isinstance(record, Metadata) and record.name == "hil.recording.end":
+                        next_part = next_part_of(record.metadata, part)
+                    elif isinstance(record, Footer):
+                        footer = True
+        except OSError as err:
+            raise SoakError(f"{part}: cannot read the recording: {err}") from err
+        except (McapError, ValueError, EOFError) as err:
+            error = f"{part}: {type(err).__name__}: {err}"
+        complete = complete and footer
+        part = next_part
     counts = {topic: expect[topic] for topic in CYCLE_TOPICS}
     cycles = counts["/timing"]
     contiguous = (not any(gaps.values()) and len(set(counts.values())) == 1 and frame_backwards == 0
                   and frame_cycles_seen == cycles and complete and not error)
     return {"contiguous": contiguous, "complete": complete, "cycles": cycles, "counts": counts, "gaps": gaps,
             "first_gap": first_gap or None, "frames": frame_count, "frame_cycles": frame_cycles_seen,
-            "frame_seq_backwards": frame_backwards, "error": error}
+            "frame_seq_backwards": frame_backwards, "error": error, "parts": parts}
 
 
 def _cmdline(pid: int) -> str:

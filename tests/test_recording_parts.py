@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.bench_soak import SoakError, check_sequences
 from hil.errors import RecordingError
 from hil.readback import read_recording, read_run
 from hil.recording_parts import PART_METADATA, PartedRecorder, part_path
@@ -80,6 +81,8 @@ def test_parts_split_by_log_time_between_cycles_and_each_stands_alone(tmp_path):
     assert run.metadata["hil.recording.end"]["submitted_cycles"] == "3500"
     assert run.metadata["hil.run"]["rate_hz"] == "1000" and PART_METADATA not in run.metadata
     assert json.loads(run.metadata["hil.recording.parts"]["paths"]) == [str(p) for p in paths]
+    soak = check_sequences(tmp_path / "run.mcap")  # the soak's streaming check follows the parts too
+    assert soak["contiguous"] and soak["cycles"] == 3500 and soak["parts"] == [str(p) for p in paths]
 
 
 def test_parts_split_by_size_and_no_limit_writes_one_file(tmp_path):
@@ -103,6 +106,8 @@ def test_a_missing_part_is_an_error_naming_it(tmp_path):
     Path(part_path(tmp_path / "run.mcap", 1)).unlink()
     with pytest.raises(RecordingError, match="continues in run-001.mcap, which does not exist"):
         read_run(tmp_path / "run.mcap")
+    with pytest.raises(SoakError, match="run-001.mcap"):
+        check_sequences(tmp_path / "run.mcap")
     with pytest.raises(RecordingError, match="part_s"):
         PartedRecorder(tmp_path / "x.mcap", robot="arm", joint_names=JOINTS, part_s=-1.0)
 
