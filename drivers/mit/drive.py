@@ -8,31 +8,11 @@ One-period state delay: a motor answers a command with the state it had when the
 arrived, and the host reads that answer at the next cycle. So the state used at cycle k is
 the reply to the command of cycle k-1 (at cycle 0: the reply to ENTER_MOTOR_MODE).
 
-Matching replies to commands: MIT frames carry no sequence number, but a motor answers every
-frame it gets exactly once, and one bus keeps their order. So the driver counts, per motor, the
-replies it is owed (frames sent minus replies read): the cycle's feedback is in when every motor
-owes nothing, i.e. its last reply read answers its last command. A reply that misses its
-deadline stays owed, so the next cycle waits for it *and* for the answer to the newer command,
-and takes the newer one. (Taking the first reply of a cycle as "the" reply instead would, after
-one late reply, read every later cycle's feedback one command behind, for good: each miss would
-add a period of delay until the loop goes unstable.)
-
-At the deadline, a motor that still owes is missing (``counters.missing``: the loop holds its
-torque) unless it owes only the answer to the last command and did answer during the cycle:
-then the reply read answers the command before, one period older than usual, and is used.
-
-A reply that never comes (lost on the wire) cannot be told from a late one by counting alone,
-and must not be waited for forever. A motor that answers in every cycle yet still owes at
-``LOST_AFTER`` deadlines in a row has its debt written off (``counters.extra
-["replies_written_off"]``), but the next collect still waits (to its deadline, and without
-calling the motor missing) for as many replies more: if they were late, they come, and the
-newest reply is again the answer to the last command; if they were lost, they are forgotten
-at that deadline. A motor that still owes at a deadline ``LOST_AFTER_S`` after its last command
-(the long waits of lockstep) has its debt written off and forgotten at once. A reply that
-comes when none is owed or awaited is counted (``"late_replies"``) and taken: it is the
-newest state; and while written-off replies are unaccounted for, ``collect`` also reads what
-is already queued once its wait is over, so that a written-off reply that came after all
-cannot leave the answer to the last command unread behind it.
+Matching replies to commands (MIT frames carry no sequence number) is counting, per motor, the
+replies it owes: drivers.mit.accounting says when a cycle's feedback is in, which motors are
+missing at the deadline (``counters.missing``: the loop holds their torque) and which replies are
+late (``counters.extra["late_replies"]``) or lost (``"replies_written_off"``). MitBus does the
+I/O and the clock for it: a reply still owed ``LOST_AFTER_S`` after the last command is lost.
 
 Pure torque control only: kp = kd = 0, t_ff = τ, clamped to the motor's T range (counted in
 ``counters.extra["torque_clamped"]``). A non-finite τ is sent as 0 and counted
@@ -50,6 +30,7 @@ import numpy as np
 
 from drivers.base import BusCounters, DriveLifecycle, DriveStatus, FrameSink
 from drivers.errors import DriveError, DriveFaultError, DriveTimeoutError
+from drivers.mit.accounting import LIMP_REPLIES, LOST_AFTER, ReplyAccounts
 from drivers.mit.codec import (
     REPLY_DLCS,
     MitSpecial,
@@ -62,29 +43,15 @@ from drivers.mit.codec import (
 )
 from drivers.mit.models import MitMotor
 
-__all__ = ["MitBus", "MitMotor", "DEFAULT_START_TIMEOUT", "CYCLIC_SEND_TIMEOUT"]
+__all__ = ["MitBus", "MitMotor", "DEFAULT_START_TIMEOUT", "CYCLIC_SEND_TIMEOUT", "LOST_AFTER", "LOST_AFTER_S"]
 
 DEFAULT_START_TIMEOUT = 5.0
-#: Deadlines in a row at which a motor that did answer still owes a reply before that reply is
-#: written off as lost (see module doc). After a stall the backlog of replies takes cycles to
-#: drain (at 1 Mbit/s the bus has ~40 % to spare for it), answering about one per cycle: too
-#: few deadlines here take such late replies for lost, and then a late one for the answer to
-#: the next command (2 did, in a realtime demo with 4 ms wire stalls; a lost reply, rare on
-#: CAN, costs this many waits to the deadline).
-LOST_AFTER = 4
 #: A reply not in this long after the last command was sent is lost, not late (a live bus
 #: answers in well under a millisecond; lockstep waits 20 ms and more for a reply).
 LOST_AFTER_S = 0.01
 #: Longest a cyclic send may wait for room in the adapter's TX queue (s). A full queue is
 #: counted (extra["tx_errors"]), not waited out: the loop's deadline matters more.
 CYCLIC_SEND_TIMEOUT = 0.001
-
-#: A motor that answers but applies no torque (a CubeMars 6-byte reply carries no error code, so
-#: a faulted AK motor just reports 0 N·m): faulted after this many replies in a row that report
-#: less than LIMP_RATIO of a command of at least LIMP_FLOOR of the motor's torque range.
-LIMP_REPLIES = 50
-LIMP_RATIO = 0.1
-LIMP_FLOOR = 0.05
 
 
 class MitBus:
@@ -133,24 +100,11 @@ class MitBus:
         self._q = [0.0] * n
         self._dq = [0.0] * n
         self._tau = [0.0] * n
-        self._owed = [0] * n  # per motor: frames sent that it has not answered yet
-        self._n_missing = 0  # motors that owe a reply
-        self._heard = [False] * n  # per motor: a reply read in this collect
-        self._short = [0] * n  # per motor: deadlines in a row at which it answered yet still owed
-        self._stale = [False] * n  # per motor: missing at the last deadline
-        self._extra = [0] * n  # per motor: written-off replies this collect still waits for
-        self._n_extra = 0  # motors with such replies
-        self._unaccounted = 0  # written-off replies not seen since: read what is queued after the wait
+        self._replies = ReplyAccounts(self.motors, self.counters)  # what each motor owes, limp counts
         self._sent_at = 0.0  # monotonic time of the last send_torques
-        self._irregular = False  # stale flags or short counts set at a deadline: to clear at a clean one
-        self._unsent = [False] * n  # per motor: its last command could not be sent
-        self._any_unsent = False
-        # per motor: the last commanded torque (joint side), the floor below which a command is
-        # too small to judge, and replies in a row that reported (almost) none of it
+        # per motor: the last commanded torque (joint side), judged against the replies' torque
         self._cmd = [0.0] * n
         self._to_joint = [m.direction * m.gear_ratio for m in self.motors]
-        self._limp_floor = [LIMP_FLOOR * max(-m.ranges.t_min, m.ranges.t_max) * m.gear_ratio for m in self.motors]
-        self._limp = [0] * n
         self._status = [DriveStatus(joint=m.name, node_id=m.motor_id) for m in self.motors]
         self._engaged = False  # some motor may be in motor mode: stop() must exit it
         self._active = False  # start() completed: torque commands accepted
@@ -254,28 +208,9 @@ class MitBus:
         self._q[i] = q_tab[(data[1] << 8) | data[2]]
         self._dq[i] = dq_tab[(data[3] << 4) | (b4 >> 4)]
         tau = self._tau[i] = tau_tab[((b4 & 0xF) << 8) | data[5]]
-        self._heard[i] = True
         cmd = self._cmd[i]
-        if abs(cmd) >= self._limp_floor[i] and abs(tau) < LIMP_RATIO * abs(cmd):
-            self._limp[i] += 1
-            if self._limp[i] == LIMP_REPLIES:
-                self._limp_fault(i, tau, cmd)
-        else:
-            self._limp[i] = 0
-        owed = self._owed[i]
-        if owed:
-            self._owed[i] = owed - 1
-            if owed == 1:
-                self._n_missing -= 1
-        else:  # the answer to a frame whose reply was written off: late, and the newest state
-            c.extra["late_replies"] += 1
-            if self._unaccounted:
-                self._unaccounted -= 1
-            extra = self._extra[i]
-            if extra:
-                self._extra[i] = extra - 1
-                if extra == 1:
-                    self._n_extra -= 1
+        if self._replies.on_reply(i, tau, cmd):
+            self._limp_fault(i, tau, cmd)
         if damiao:
             error: int | None = b0 >> 4
         elif n == 8:
@@ -298,68 +233,15 @@ class MitBus:
             self._mark_fault(i, f"reports {tau:.2f} N·m against {cmd:.2f} N·m commanded for {LIMP_REPLIES} replies "
                                 f"in a row: not producing torque (faulted or unpowered; its replies carry no error code)")
 
-    def _expect_reply(self, i: int) -> None:
-        if not self._owed[i]:
-            self._n_missing += 1
-        self._owed[i] += 1
-
     def _reset_replies(self) -> None:
-        n = len(self.motors)
-        self._owed = [0] * n
-        self._heard = [False] * n
-        self._short = [0] * n
-        self._stale = [False] * n
-        self._n_missing = 0
-        self._extra = [0] * n
-        self._n_extra = 0
-        self._unaccounted = 0
-        self._irregular = False
-        self._unsent = [False] * n
-        self._any_unsent = False
-        self._cmd = [0.0] * n
-        self._limp = [0] * n
-
-    def _settle(self) -> int:
-        """At the deadline: forget the written-off replies that did not come; how many motors
-        are missing (see module doc); write off the replies of a motor that answered yet owed at
-        LOST_AFTER deadlines in a row (awaited once more), or long after the last command."""
-        if self._n_extra:
-            self._extra, self._n_extra = [0] * len(self._extra), 0
-        if not self._n_missing:  # every motor answered its last command (the usual cycle)
-            if self._irregular:
-                n = len(self._owed)
-                self._stale, self._short, self._irregular = [False] * n, [0] * n, False
-            return 0
-        owed, heard, short, stale = self._owed, self._heard, self._short, self._stale
-        overdue = time.monotonic() - self._sent_at >= LOST_AFTER_S
-        missing = 0
-        for i, n in enumerate(owed):
-            if not n:
-                short[i] = 0
-                stale[i] = False
-                continue
-            stale[i] = n > 1 or not heard[i]
-            missing += stale[i]
-            if not heard[i]:  # silent this cycle (stalled, or dead): whatever it owes may still come
-                short[i] = 0
-                continue
-            short[i] += 1
-            if overdue or short[i] >= LOST_AFTER:
-                owed[i] = 0
-                short[i] = 0
-                self._n_missing -= 1
-                self.counters.extra["replies_written_off"] += n
-                self._unaccounted += n
-                if not overdue:  # perhaps late: the next collect waits for them too
-                    self._extra[i] = n
-                    self._n_extra += 1
-        self._irregular = True  # stale flags or short counts to clear at the next clean deadline
-        return missing
+        self._replies.reset()
+        self._cmd = [0.0] * len(self.motors)
 
     def _receive(self, deadline: float) -> int:
         """Receive until no reply is owed or awaited, or the deadline passes; returns how many
         motors owe one."""
-        while self._n_missing or self._n_extra:
+        replies = self._replies
+        while replies.n_missing or replies.n_extra:
             remaining = deadline - time.monotonic()
             try:
                 msg = self._bus.recv(timeout=remaining if remaining > 0.0 else 0.0)
@@ -370,7 +252,7 @@ class MitBus:
                     break
                 continue
             self._on_frame(msg)
-        return self._n_missing
+        return replies.n_missing
 
     def _drain(self) -> None:
         """Process whatever is already queued (stale replies from before start, late ones)."""
@@ -382,17 +264,17 @@ class MitBus:
 
     def _special_round(self, kind: MitSpecial, deadline: float, timeout: float) -> None:
         for i, m in enumerate(self.motors):
-            self._expect_reply(i)
+            self._replies.expect(i)
             self._send(self._message(m, special_frame(kind)), cyclic=False)
         if self._receive(deadline):
-            missing = [f"{m.name} (id 0x{m.motor_id:X})" for i, m in enumerate(self.motors) if self._owed[i]]
-            for i, m in enumerate(self.motors):
-                if self._owed[i]:
-                    self._status[i].lifecycle = DriveLifecycle.FAULT
-                    self._status[i].state = "NO REPLY"
+            owing = self._replies.owing()
+            missing = [f"{self.motors[i].name} (id 0x{self.motors[i].motor_id:X})" for i in owing]
+            for i in owing:
+                self._status[i].lifecycle = DriveLifecycle.FAULT
+                self._status[i].state = "NO REPLY"
             raise DriveTimeoutError(
                 f"MitBus {self.name}: no reply to {kind.name} from {', '.join(missing)} within {timeout:g} s")
-        self._heard = [False] * len(self.motors)
+        self._replies.clear_heard()
 
     # ------------------------------------------------------------------ CyclicBus
 
@@ -439,26 +321,19 @@ class MitBus:
         :raises DriveError: only if the bus itself fails (bad frames are counted, not raised).
         """
         self._receive(deadline)
-        if self._unaccounted:
+        replies = self._replies
+        if replies.unaccounted:
             self._drain()
-        missing = self._settle()
-        heard = self._heard
-        if self._any_unsent:  # a motor whose command never went out has no new state either
-            unsent = self._unsent
-            for i, u in enumerate(unsent):
-                unsent[i] = u and not heard[i] and not self._owed[i]
-                missing += unsent[i]
-            self._any_unsent = any(unsent)  # until the next send_torques, for missing_joints()
-        for i in range(len(heard)):
-            heard[i] = False
+        # the clock is read only when some motor owes (not in the usual cycle)
+        overdue = bool(replies.n_missing) and time.monotonic() - self._sent_at >= LOST_AFTER_S
+        missing = replies.settle(overdue)
         if missing:
             self.counters.missing += missing
         return missing
 
     def missing_joints(self) -> tuple[str, ...]:
         """Motors (with ids) that were missing at the last deadline."""
-        return tuple(f"{m.name} (id 0x{m.motor_id:X})" for m, stale, unsent in zip(self.motors, self._stale, self._unsent)
-                     if stale or unsent)
+        return tuple(f"{self.motors[i].name} (id 0x{self.motors[i].motor_id:X})" for i in self._replies.missing())
 
     def feedback(self, position: np.ndarray, velocity: np.ndarray, torque: np.ndarray) -> None:
         """Latest joint-side state: rad, rad/s, N·m (the reply's measured torque)."""
@@ -478,11 +353,9 @@ class MitBus:
         extra = self.counters.extra
         isfinite = math.isfinite
         fd = self.fd
-        owed = self._owed
+        replies = self._replies
         self._sent_at = time.monotonic()
-        if self._any_unsent:
-            self._unsent = [False] * len(owed)
-            self._any_unsent = False
+        replies.begin_commands()
         send = self._send
         Message = can.Message
         for i, m in enumerate(self.motors):
@@ -502,12 +375,9 @@ class MitBus:
             self._cmd[i] = t * self._to_joint[i]
             if send(Message(arbitration_id=m.motor_id, data=head + bytes((nibble | (code >> 8), code & 0xFF)),
                             is_extended_id=False, is_fd=fd, bitrate_switch=fd), cyclic=True):
-                if not owed[i]:  # _expect_reply
-                    self._n_missing += 1
-                owed[i] += 1
+                replies.expect(i)
             else:  # not on the wire: no answer to wait for, but next cycle's feedback is stale
-                self._unsent[i] = True
-                self._any_unsent = True
+                replies.not_sent(i)
 
     def statuses(self) -> list[DriveStatus]:
         """Copies of the per-motor status (faults are latched until the next start())."""
