@@ -8,19 +8,11 @@ In realtime, a SYNC is answered first (from the arm as integrated so far) and th
 is integrated once every SYNC bus answered the cycle's SYNC, while the controller computes.
 
 MIT motors have no SYNC: each applies a command when it arrives and answers at once with the
-arm's state at that instant; the commands of one cycle arrive a frame time apart. In realtime
-the arm is integrated to each frame's arrival on the torques that held until it, exactly as
-if it were integrated first, but not on the way from a frame to its answer: the answer reports
-the arm predicted to the arrival (accelerations from the dynamics at both ends of the span,
-taken to vary linearly: within a quarter of the replies' velocity resolution of the exact
-state, tests/test_mit_realtime.py), and the exact integration of the round's spans follows
-once the round is complete, while the controller computes. While no frame comes the arm is
-kept within MIT_CATCH_UP_S of the wall clock; a frame that finds it further behind than
-MIT_PREDICT_MAX_S, a special frame (it may enable or disable a drive), or a drive fault or
-disturbance step due in the span is answered after integrating. (Integrating first put
-~0.1-0.3 ms of plant work per frame, on a loaded host, between each command and its answer,
-and the round's three in a row: the last reply of a 1 kHz cycle came close to the cycle's end,
-often after it.)
+arm's state at that instant. In realtime the answer reports the arm predicted to the frame's
+arrival and the exact integration follows once the command round is complete
+(virtual_bus/mit_realtime.py says why and when a frame waits for it instead).
+
+The shared types are virtual_bus/emulator_types.py.
 """
 from __future__ import annotations
 
@@ -28,88 +20,30 @@ import queue
 import select
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 import can
 import numpy as np
 
-from drivers.errors import ProtocolDecodeError
-from drivers.mit.codec import classify
 from virtual_bus.arm import ArmPlant
 from virtual_bus.bus import HubBus
+from virtual_bus.emulator_types import (
+    DriveFaultEvent,
+    EmulatedBus,
+    EmulatorError,
+    EmulatorStats,
+    SilenceableBus,
+    uses_sync,
+)
 from virtual_bus.errors import VirtualBusError
 
+# MIT_PREDICT_MAX_S is read from this module's namespace at each frame, so setting
+# virtual_bus.emulator.MIT_PREDICT_MAX_S changes it (tests/test_mit_realtime_emulator.py)
+from virtual_bus.mit_realtime import MIT_CATCH_UP_S, MIT_PREDICT_MAX_S, event_within, is_special, predicted
+
+__all__ = ["CLOCKS", "MIT_CATCH_UP_S", "MIT_PREDICT_MAX_S", "DriveFaultEvent", "EmulatedBus", "Emulator",
+           "EmulatorError", "EmulatorStats", "SilenceableBus"]
 CLOCKS = ("realtime", "lockstep")
-#: Realtime MIT: a frame that finds the arm integrated to within this of its arrival is answered
-#: from the arm predicted to that instant, before the integration catches up (module doc).
-#: A round's three spans since the last catch-up take up to ~0.5 ms.
-MIT_PREDICT_MAX_S = 0.8e-3
-#: Realtime MIT: while no frame comes, the arm is integrated to the wall clock this long after
-#: the last frame and then as often, so that a frame's span is short (the prediction's error
-#: grows as its cube: over 0.4 ms it stays under a quarter of the velocity resolution).
-MIT_CATCH_UP_S = 0.4e-3
-
-
-class EmulatorError(VirtualBusError):
-    """The emulator cannot run (bad clock, a bus that went away)."""
-
-
-@dataclass
-class EmulatedBus:
-    """One bus with the device group on it and which arm joints that group drives."""
-
-    bus: can.BusABC
-    # Cia402DeviceGroup | MitDeviceGroup: handle, is_sync, torques, set_state, on_sync, poll, close (a group
-    # whose is_sync is ever true takes on_sync(now, sampled): `sampled()` once its TPDOs are out)
-    group: Any
-    indices: tuple[int, ...]
-    silencer: "SilenceableBus | None" = None  # what the group sends through, to make drives go silent
-
-
-@dataclass
-class EmulatorStats:
-    frames: int = 0
-    triggers: int = 0
-    plant_time_s: float = 0.0
-    errors: list[str] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class DriveFaultEvent:
-    """A scheduled drive-side fault: at plant time `at_s`, joint `index` faults (EMCY `code`)
-    or, with code None, goes silent (lost power: no heartbeat, no PDOs, no replies)."""
-
-    at_s: float
-    index: int
-    code: int | None
-
-
-class SilenceableBus:
-    """The device side's view of a bus, with frames of silenced nodes swallowed.
-
-    Why a proxy: a dead drive sends nothing; the device group keeps running its state machine,
-    but nothing it says reaches the wire.
-    """
-
-    def __init__(self, bus: can.BusABC) -> None:
-        self._bus = bus
-        self.silenced: set[int] = set()
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self.silenced and _sender_node(msg) in self.silenced:
-            return
-        self._bus.send(msg, timeout)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._bus, name)
-
-
-def _sender_node(msg: can.Message) -> int:
-    """Node id of a device-side frame: CANopen puts it in the id, MIT replies in data[0]."""
-    if msg.arbitration_id >= 0x080:
-        return msg.arbitration_id & 0x7F
-    return msg.data[0] & 0x0F if msg.data else -1
 
 
 class Emulator:
@@ -143,16 +77,16 @@ class Emulator:
         #: the drives' own watchdogs stop the arm when the controller goes silent
         self.brake_log: list[tuple[int, float, float]] = []
         self._last_rx = time.monotonic()
-        sync_buses = [eb for eb in self.buses if _uses_sync(eb)]
+        sync_buses = [eb for eb in self.buses if uses_sync(eb)]
         #: the bus whose SYNC marks the cycle; None when no bus uses SYNC (MIT rounds do)
         self._primary: EmulatedBus | None = sync_buses[0] if sync_buses else None
         self._sync_buses = sync_buses
         #: realtime: every SYNC is answered at once, and each period is integrated right after
         #: every SYNC bus answered its SYNC of the cycle
         self._predict = clock == "realtime" and bool(sync_buses)
-        #: realtime with MIT buses only: answer first from the predicted arm (module doc); the
-        #: spans answered so and not integrated yet (end, torques held over it), and the
-        #: predicted state at the last one's end
+        #: realtime with MIT buses only: answer first from the predicted arm
+        #: (virtual_bus/mit_realtime.py); the spans answered so and not integrated yet (end,
+        #: torques held over it), and the predicted state at the last one's end
         self._mit_realtime = clock == "realtime" and not sync_buses
         self._mit_spans: list[tuple[float, np.ndarray]] = []
         self._mit_pred: tuple[float, np.ndarray, np.ndarray] = (0.0, plant.q, plant.dq)
@@ -348,13 +282,13 @@ class Emulator:
             self._trigger(now)
 
     def _handle_mit_realtime(self, eb: EmulatedBus, msg: can.Message, now: float) -> bool:
-        """One frame on a realtime MIT bus (module doc): answered from the arm predicted to
-        `now`; the exact integration of the spans since the arm's integrated time, each on the
-        torques that held over it, waits until the command round is complete (or the arm is
-        idle, or must be exact). Returns whether the frame completed a command round."""
+        """One frame on a realtime MIT bus (virtual_bus/mit_realtime.py): answered from the arm
+        predicted to `now`; the exact integration of the spans since the arm's integrated time,
+        each on the torques that held over it, waits until the command round is complete (or
+        the arm is idle, or must be exact). Returns whether the frame completed a command round."""
         t = now - self._t0
-        if (not self._released or _is_special(msg) or t - self.plant.t > MIT_PREDICT_MAX_S
-                or self._event_within(t - self.plant.t)):
+        if (not self._released or is_special(msg) or t - self.plant.t > MIT_PREDICT_MAX_S
+                or event_within(self.plant, self._faults, t - self.plant.t)):
             self._flush_spans()
             self._advance_realtime(now)  # integrate first, exactly
             self._publish_state()
@@ -390,28 +324,11 @@ class Emulator:
         self._mit_spans.clear()
         self._publish_state()
 
-    def _event_within(self, span: float) -> bool:
-        """A drive fault or a disturbance step due in the next `span` of plant time?"""
-        t1 = self.plant.t + span
-        if self._faults and self._faults[0].at_s <= t1:
-            return True
-        step = getattr(self.plant.disturbance, "step_time_s", None)
-        return step is not None and self.plant.t < step <= t1
-
     def _predicted(self, t: float, q: np.ndarray, dq: np.ndarray, span: float,
                    tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The arm `span` after state (t, q, dq) on `tau` (braked joints stay where they are
-        held): the accelerations at both ends (the far one at the Taylor-predicted state), taken
-        to vary linearly over the span; velocity error O(span³)."""
-        plant, fd = self.plant, self.plant.model.forward_dynamics
-        a0 = fd(q, dq, tau - plant.disturbance_at(t))
-        a1 = fd(q + span * (dq + (0.5 * span) * a0), dq + span * a0, tau - plant.disturbance_at(t + span))
-        q_next = q + span * (dq + (span / 6.0) * (2.0 * a0 + a1))
-        dq_next = dq + (0.5 * span) * (a0 + a1)
-        if self._braked.any():
-            q_next[self._braked] = q[self._braked]
-            dq_next[self._braked] = 0.0
-        return q_next, dq_next
+        """The arm `span` after state (t, q, dq) on `tau`, the braked joints held: every answer's
+        prediction goes through here (mit_realtime.predicted), so a test can watch them."""
+        return predicted(self.plant, self._braked, t, q, dq, span, tau)
 
     def _next_poll(self, dev: float) -> float:
         """When the drives' timers are next due (device time); realtime MIT: also when the arm
@@ -534,18 +451,3 @@ def _selectable(buses: Sequence[EmulatedBus]) -> list[int] | None:
             return None
         fds.append(fd)
     return fds
-
-
-def _is_special(msg: can.Message) -> bool:
-    """An MIT special frame (enter/exit motor mode, set zero, clear error), or anything but a
-    plain command (drivers.mit.codec.classify, as the motor decides): it may enable or disable a
-    drive, so the arm is made exact first."""
-    try:
-        return classify(msg.data, can_id=msg.arbitration_id) is not None
-    except ProtocolDecodeError:
-        return True
-
-
-def _uses_sync(eb: EmulatedBus) -> bool:
-    """True for groups whose cycle is triggered by SYNC (CiA 402), False for MIT."""
-    return bool(eb.group.is_sync(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)))

@@ -1,0 +1,80 @@
+"""What the plant emulator serves and reports: its buses, stats, scheduled drive faults, errors.
+
+Apart from emulator.py so that the emulator, its run loop (emulator_loop.py) and the processes
+that build it (hil/plant_main.py) share them without importing each other.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from virtual_bus.errors import VirtualBusError
+
+
+class EmulatorError(VirtualBusError):
+    """The emulator cannot run (bad clock, a bus that went away)."""
+
+
+@dataclass
+class EmulatedBus:
+    """One bus with the device group on it and which arm joints that group drives."""
+
+    bus: can.BusABC
+    # Cia402DeviceGroup | MitDeviceGroup: handle, is_sync, torques, set_state, on_sync, poll, close (a group
+    # whose is_sync is ever true takes on_sync(now, sampled): `sampled()` once its TPDOs are out)
+    group: Any
+    indices: tuple[int, ...]
+    silencer: "SilenceableBus | None" = None  # what the group sends through, to make drives go silent
+
+
+@dataclass
+class EmulatorStats:
+    frames: int = 0
+    triggers: int = 0
+    plant_time_s: float = 0.0
+    errors: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class DriveFaultEvent:
+    """A scheduled drive-side fault: at plant time `at_s`, joint `index` faults (EMCY `code`)
+    or, with code None, goes silent (lost power: no heartbeat, no PDOs, no replies)."""
+
+    at_s: float
+    index: int
+    code: int | None
+
+
+class SilenceableBus:
+    """The device side's view of a bus, with frames of silenced nodes swallowed.
+
+    Why a proxy: a dead drive sends nothing; the device group keeps running its state machine,
+    but nothing it says reaches the wire.
+    """
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self._bus = bus
+        self.silenced: set[int] = set()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.silenced and _sender_node(msg) in self.silenced:
+            return
+        self._bus.send(msg, timeout)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._bus, name)
+
+
+def _sender_node(msg: can.Message) -> int:
+    """Node id of a device-side frame: CANopen puts it in the id, MIT replies in data[0]."""
+    if msg.arbitration_id >= 0x080:
+        return msg.arbitration_id & 0x7F
+    return msg.data[0] & 0x0F if msg.data else -1
+
+
+
+def uses_sync(eb: EmulatedBus) -> bool:
+    """True for groups whose cycle is triggered by SYNC (CiA 402), False for MIT."""
+    return bool(eb.group.is_sync(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)))
