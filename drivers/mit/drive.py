@@ -36,11 +36,11 @@ from drivers.mit.codec import (
     MitSpecial,
     ReplyFlavour,
     encode_command,
-    prepare,
     reply_error_is_fault,
     reply_error_text,
     special_frame,
 )
+from drivers.mit.host_tables import joint_tables, reply_routes, torque_templates
 from drivers.mit.models import MitMotor
 
 __all__ = ["MitBus", "MitMotor", "DEFAULT_START_TIMEOUT", "CYCLIC_SEND_TIMEOUT", "LOST_AFTER", "LOST_AFTER_S"]
@@ -91,10 +91,7 @@ class MitBus:
         self.send_timeout = CYCLIC_SEND_TIMEOUT
         self._bus = bus
         self._sink = frame_sink
-        self._check_unique()
-        damiao = self.reply_flavour is ReplyFlavour.DAMIAO
-        # Replies are routed by (arbitration id, byte0 key): all motors usually answer on id 0.
-        self._route = {(m.master_id, (m.motor_id & 0xF) if damiao else m.motor_id): i for i, m in enumerate(self.motors)}
+        self._route = reply_routes(name, self.motors, self.reply_flavour)  # (id, byte0 key) -> motor index
         self._master_ids = frozenset(m.master_id for m in self.motors)
         n = len(self.motors)
         self._q = [0.0] * n
@@ -108,54 +105,14 @@ class MitBus:
         self._status = [DriveStatus(joint=m.name, node_id=m.motor_id) for m in self.motors]
         self._engaged = False  # some motor may be in motor mode: stop() must exit it
         self._active = False  # start() completed: torque commands accepted
-        # Pure-torque command template: bytes 0-5 and byte6's high nibble fixed (p=v=kp=kd=0),
-        # only the 12 torque bits change per cycle.
-        self._templates = [encode_command(0.0, 0.0, 0.0, 0.0, m.ranges.t_min, m.ranges) for m in self.motors]
-        # Per motor: the 6 fixed bytes, byte6's fixed high nibble and the torque encoder
-        # (float_to_uint by threshold table, bit-identical: drivers.mit.codec.FieldCodec).
-        self._tx = [(tpl[:6], tpl[6] & 0xF0, prepare(m.ranges).t.with_thresholds(), m.ranges.t_min, m.ranges.t_max)
-                    for tpl, m in zip(self._templates, self.motors)]
-        # Per motor: reply code -> joint-side value tables, i.e. m.joint_position(uint_to_float(u, ...))
-        # for every code u (built with those very functions, so decoding is a lookup).
-        self._rx = [self._joint_tables(m) for m in self.motors]
+        # Per motor: the pure-torque command template and its torque encoder; reply code ->
+        # joint-side value tables (drivers.mit.host_tables: bit-identical to the codec).
+        self._tx = torque_templates(self.motors)
+        self._rx = [joint_tables(m) for m in self.motors]
         for key in ("torque_clamped", "torque_nonfinite", "tx_errors", "late_replies", "replies_written_off"):
             self.counters.extra.setdefault(key, 0)
 
-    _JOINT_TABLES: dict[tuple[object, ...], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = {}
-
-    @classmethod
-    def _joint_tables(cls, m: MitMotor) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-        """(position, velocity, torque) joint-side tables indexed by reply code (shared per process)."""
-        key = (m.ranges, m.gear_ratio, m.direction)
-        tables = cls._JOINT_TABLES.get(key)
-        if tables is None:
-            rc = prepare(m.ranges)
-            tables = (tuple(m.joint_position(x) for x in rc.p.decode_table),
-                      tuple(m.joint_velocity(x) for x in rc.v.decode_table),
-                      tuple(m.joint_torque(x) for x in rc.t.decode_table))
-            if len(cls._JOINT_TABLES) >= 32:
-                cls._JOINT_TABLES.clear()
-            cls._JOINT_TABLES[key] = tables
-        return tables
-
-    def _check_unique(self) -> None:
-        seen_names: set[str] = set()
-        seen_ids: set[int] = set()
-        seen_keys: dict[tuple[int, int], str] = {}
-        damiao = self.reply_flavour is ReplyFlavour.DAMIAO
-        for m in self.motors:
-            if m.name in seen_names:
-                raise DriveError(f"MitBus {self.name}: joint name {m.name!r} used twice")
-            if m.motor_id in seen_ids:
-                raise DriveError(f"MitBus {self.name}: motor id 0x{m.motor_id:X} used twice ({m.name})")
-            key = (m.master_id, (m.motor_id & 0xF) if damiao else m.motor_id)
-            if key in seen_keys:
-                raise DriveError(
-                    f"MitBus {self.name}: {m.name} and {seen_keys[key]} reply on id 0x{m.master_id:X} with the same "
-                    f"Damiao id nibble 0x{key[1]:X}; give them different master ids")
-            seen_names.add(m.name)
-            seen_ids.add(m.motor_id)
-            seen_keys[key] = m.name
+    _joint_tables = staticmethod(joint_tables)  # the reply tables of a motor, as MitBus decodes
 
     # ------------------------------------------------------------------ frames
 
