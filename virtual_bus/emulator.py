@@ -12,21 +12,20 @@ arm's state at that instant. In realtime the answer reports the arm predicted to
 arrival and the exact integration follows once the command round is complete
 (virtual_bus/mit_realtime.py says why and when a frame waits for it instead).
 
-The shared types are virtual_bus/emulator_types.py.
+Frames come from the run loop (virtual_bus/emulator_loop.py, mixed in); this module decides
+what each does to the drives and the arm. The shared types are virtual_bus/emulator_types.py.
 """
 from __future__ import annotations
 
-import queue
-import select
 import threading
 import time
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import can
 import numpy as np
 
 from virtual_bus.arm import ArmPlant
-from virtual_bus.bus import HubBus
+from virtual_bus.emulator_loop import RunLoop, selectable
 from virtual_bus.emulator_types import (
     DriveFaultEvent,
     EmulatedBus,
@@ -43,10 +42,13 @@ from virtual_bus.mit_realtime import MIT_CATCH_UP_S, MIT_PREDICT_MAX_S, event_wi
 
 __all__ = ["CLOCKS", "MIT_CATCH_UP_S", "MIT_PREDICT_MAX_S", "DriveFaultEvent", "EmulatedBus", "Emulator",
            "EmulatorError", "EmulatorStats", "SilenceableBus"]
+#: the name the run loop's bus check had here (tests import it)
+_selectable = selectable
+
 CLOCKS = ("realtime", "lockstep")
 
 
-class Emulator:
+class Emulator(RunLoop):
     def __init__(self, plant: ArmPlant, buses: Sequence[EmulatedBus], *, clock: str, period_s: float,
                  on_trigger: Callable[[float], None] | None = None,
                  faults: Sequence[DriveFaultEvent] = ()) -> None:
@@ -336,76 +338,6 @@ class Emulator:
         due = min(b.group.poll(dev) for b in self.buses)
         return min(due, max(self._mit_catch_up_at, dev)) if self._mit_realtime else due
 
-    def run(self) -> EmulatorStats:
-        """Serve frames until stop(); one bus is read directly, several by select() on their
-        sockets (hilbus, SocketCAN) or else through reader threads."""
-        next_poll = 0.0
-        if len(self.buses) > 1 and (fds := _selectable(self.buses)) is not None:
-            return self._run_select(fds)
-        if len(self.buses) == 1:
-            eb = self.buses[0]
-            while not self._stop.is_set():
-                timeout = max(0.0, min(0.05, next_poll - self.device_time(time.monotonic()))) if next_poll else 0.05
-                try:
-                    msg = eb.bus.recv(timeout)
-                except can.CanError as err:
-                    raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
-                next_poll = self._served(eb, msg, time.monotonic(), next_poll)
-            return self.stats
-        inbox: queue.SimpleQueue[tuple[EmulatedBus, can.Message | Exception]] = queue.SimpleQueue()
-        readers = [threading.Thread(target=self._reader, args=(eb, inbox), daemon=True) for eb in self.buses]
-        for r in readers:
-            r.start()
-        while not self._stop.is_set():
-            dev = self.device_time(time.monotonic())
-            try:
-                eb, item = inbox.get(timeout=max(0.0, min(0.05, next_poll - dev)) if next_poll else 0.05)
-            except queue.Empty:
-                eb, item = self.buses[0], None
-            if isinstance(item, Exception):
-                raise EmulatorError(f"bus {eb.bus.channel_info}: {item}") from item
-            next_poll = self._served(eb, item, time.monotonic(), next_poll)
-        return self.stats
-
-    def _run_select(self, fds: list[int]) -> EmulatorStats:
-        """Several buses in this thread: wait on all their sockets at once, then take one frame
-        from each readable bus per round (no reader thread, so no thread hop per frame)."""
-        pairs = list(zip(fds, self.buses))
-        next_poll = 0.0
-        while not self._stop.is_set():
-            dev = self.device_time(time.monotonic())
-            timeout = max(0.0, min(0.05, next_poll - dev)) if next_poll else 0.05
-            try:
-                ready = select.select(fds, [], [], timeout)[0]
-            except (OSError, ValueError) as err:
-                raise EmulatorError(f"waiting on the buses: {err}") from err
-            for fd, eb in pairs:
-                if fd not in ready:
-                    continue
-                try:
-                    msg = eb.bus.recv(0.0)
-                except can.CanError as err:
-                    raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
-                next_poll = self._served(eb, msg, time.monotonic(), next_poll)
-            if not ready:
-                now = time.monotonic()
-                dev = self.device_time(now)
-                if dev >= next_poll:
-                    next_poll = self._next_poll(dev)
-                    self._idle(now)
-        return self.stats
-
-    def _served(self, eb: EmulatedBus, msg: can.Message | None, now: float, next_poll: float) -> float:
-        """Handle one frame (or none: a timeout), then run the drives' timers when due;
-        returns when they are next due (device time)."""
-        if msg is not None:
-            self.handle(eb, msg, now)
-        dev = self.device_time(now)
-        if dev >= next_poll:
-            next_poll = self._next_poll(dev)
-            self._idle(now)
-        return next_poll
-
     def _idle(self, now: float) -> None:
         """After the drives' timers ran: a realtime arm keeps moving (or is braked) with no frames."""
         if self._mit_realtime:
@@ -420,34 +352,7 @@ class Emulator:
             self._update_brakes()
         self._publish_state()
 
-    def _reader(self, eb: EmulatedBus, inbox: "queue.SimpleQueue[Any]") -> None:
-        while not self._stop.is_set():
-            try:
-                msg = eb.bus.recv(0.05)
-            except Exception as err:  # noqa: BLE001 - handed to the main thread, which raises it
-                inbox.put((eb, err))
-                return
-            if msg is not None:
-                inbox.put((eb, msg))
-
     def close(self) -> None:
         for eb in self.buses:
             eb.group.close()
 
-
-def _selectable(buses: Sequence[EmulatedBus]) -> list[int] | None:
-    """The file descriptors to select() on, when every bus is one whose readable socket means
-    a frame for recv (hilbus, python-can SocketCAN); None otherwise (reader threads)."""
-    fds = []
-    for eb in buses:
-        bus = eb.bus
-        if not (isinstance(bus, HubBus) or type(bus).__name__ == "SocketcanBus"):
-            return None
-        try:
-            fd = bus.fileno()
-        except (NotImplementedError, OSError, ValueError):
-            return None
-        if not isinstance(fd, int) or fd < 0:
-            return None
-        fds.append(fd)
-    return fds
