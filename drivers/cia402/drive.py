@@ -4,101 +4,38 @@ Coexistence with canopen (the STYLE.md "notify seam"): one `canopen.Network(bus)
 never `connect()`ed, so there is no Notifier thread. Its outbound seam (`send_message`) goes
 through `_send` (counters + frame sink); inbound, the only frames handed to
 `network.notify` are SDO responses. The SDO client waits for its response by pumping
-`bus.recv` itself (`_PumpedSdoClient.read_response`), dispatching every other frame it meets
-to the same decoder as the cyclic path. canopen thus provides SDO (expedited/segmented,
-abort codes), NMT commands, the object dictionary from the EDS and the PDO map writes, while
-the cyclic path (SYNC, RPDO1, TPDO1/2, EMCY, heartbeat) is our own lean code.
+`bus.recv` itself (`_pump`; the adapters are in drivers/cia402/host_canopen.py), dispatching
+every other frame it meets to the same decoder as the cyclic path. canopen thus provides SDO
+(expedited/segmented, abort codes), NMT commands, the object dictionary from the EDS and the
+PDO map writes, while the cyclic path (SYNC, RPDO1, TPDO1/2, EMCY, heartbeat) is our own lean code.
 
-Start-up per drive: NMT pre-operational; check 0x1000 (CiA 402) and 0x6076 (rated torque
-agrees with JointScaling); 0x6060 = 10, 0x6071 = 0, optional 0x6072; RPDO1/TPDO1/TPDO2
-remapped and read back; other PDOs disabled; 0x1017, 0x1016:1, 0x6007; NMT start; then the
-402 enable sequence with per-state timeouts (RPDO1 + SYNC per step, statusword by SDO).
+Start-up per drive (drivers/cia402/startup.py): device type, rated torque, CST mode, PDO
+mapping read back, heartbeat and watchdog settings over SDO; NMT start; then the 402 enable
+sequence. This module keeps the frame dispatch and the cycle.
 """
 from __future__ import annotations
 
 import dataclasses
-import queue
-import struct
 import time
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Sequence
 
 import can
-import canopen
 import numpy as np
-from canopen.sdo import SdoAbortedError, SdoClient, SdoCommunicationError, SdoVariable
-from canopen.sdo.constants import REQUEST_DOWNLOAD, REQUEST_UPLOAD, RESPONSE_ABORTED
 
 from drivers.base import BusCounters, DriveLifecycle, DriveStatus, FrameSink
 from drivers.cia402 import codec
-from drivers.cia402.codec import CobBase, MappingEntry, NmtCommand, NmtState, Od
-from drivers.cia402.objects import DEFAULT_EDS_PATH, Cia402Joint, check_joints
-from drivers.cia402.statemachine import Controlword, State402, decode_state, next_controlword
-from drivers.errors import ConfigurationError, DriveError, DriveTimeoutError, ProtocolDecodeError
+from drivers.cia402.codec import CobBase, NmtCommand, NmtState
+from drivers.cia402.host_canopen import SDO_ATTEMPTS, DriveSdo, HostNetwork, HostNode
+from drivers.cia402.objects import DEFAULT_EDS_PATH, Cia402Joint
+from drivers.cia402.startup import PDO_NOT_VALID, check_bus_options, configure_drive, enable_all
+from drivers.cia402.statemachine import Controlword, State402, decode_state
+from drivers.cia402.status import on_emcy, on_heartbeat, on_state_change
+from drivers.errors import ConfigurationError, DriveError, ProtocolDecodeError
 
-PDO_NOT_VALID = 0x80000000
+__all__ = ["PDO_NOT_VALID", "SDO_ATTEMPTS", "SYNC_MODES", "Cia402Bus", "Cia402Joint"]
+
 _KIND_TPDO1, _KIND_TPDO2, _KIND_EMCY, _KIND_HEARTBEAT, _KIND_SDO = range(5)
-#: tries per SDO request (canopen's MAX_RETRIES counts tries, not retries)
-SDO_ATTEMPTS = 3
-
-
-class _PumpedSdoClient(SdoClient):
-    """canopen's SDO client, waiting for responses by pumping the bus instead of a thread."""
-
-    def __init__(self, rx_cobid: int, tx_cobid: int, od, pump: Callable[[Callable[[], bool], float], bool]):
-        super().__init__(rx_cobid, tx_cobid, od)
-        self._pump = pump
-        self.last_object = (0, 0)  # (index, subindex) of the last initiated transfer
-
-    def send_request(self, request) -> None:
-        if request[0] & 0xE0 in (REQUEST_UPLOAD, REQUEST_DOWNLOAD):
-            self.last_object = struct.unpack_from("<HB", bytes(request), 1)
-        super().send_request(request)
-
-    def read_response(self) -> bytes:
-        self._pump(lambda: not self.responses.empty(), time.monotonic() + self.RESPONSE_TIMEOUT)
-        try:
-            response = self.responses.get_nowait()
-        except queue.Empty:
-            raise SdoCommunicationError("No SDO response received") from None
-        if response[0] == RESPONSE_ABORTED:
-            raise SdoAbortedError(struct.unpack_from("<L", response, 4)[0])
-        return response
-
-
-class _HostNode(canopen.RemoteNode):
-    """RemoteNode whose SDO channel is a _PumpedSdoClient."""
-
-    def __init__(self, node_id: int, eds: str, pump, sdo_timeout: float) -> None:
-        self._pump = pump
-        self._sdo_timeout = sdo_timeout
-        super().__init__(node_id, eds)
-
-    def add_sdo(self, rx_cobid, tx_cobid):
-        client = _PumpedSdoClient(rx_cobid, tx_cobid, self.object_dictionary, self._pump)
-        client.RESPONSE_TIMEOUT = self._sdo_timeout
-        # a lost frame on a noisy bus must not fail commissioning: expedited requests are
-        # idempotent, so resend up to SDO_ATTEMPTS times before giving up
-        client.MAX_RETRIES = SDO_ATTEMPTS
-        self.sdo_channels.append(client)
-        if self.has_network():
-            self.network.subscribe(client.tx_cobid, client.on_response)
-        return client
-
-
-class _HostNetwork(canopen.Network):
-    """canopen Network whose outbound frames go through Cia402Bus._send."""
-
-    def __init__(self, owner: "Cia402Bus") -> None:
-        super().__init__(owner._bus)
-        self._owner = owner
-
-    def send_message(self, can_id: int, data, remote: bool = False) -> None:
-        self._owner._send(can_id, bytes(data), remote)
-
-    def send_periodic(self, *args, **kwargs):  # noqa: D401 - never used by the host
-        raise DriveError("Cia402Bus paces every frame itself; canopen periodic tasks are not used")
 
 
 #: When the host sends SYNC (Cia402Bus ``sync``). "in_cycle": begin_cycle sends it and collect
@@ -135,23 +72,12 @@ class Cia402Bus:
         sync: str = "in_cycle",
     ) -> None:
         self._joints = tuple(joints)
-        check_joints(self._joints)
-        if not 0 < heartbeat_ms <= 0xFFFF:
-            raise ConfigurationError(f"bus {name}: heartbeat_ms must be 1..65535, got {heartbeat_ms}")
-        if not 1 <= master_node_id <= 127 or master_node_id in {j.node_id for j in self._joints}:
-            raise ConfigurationError(f"bus {name}: master_node_id {master_node_id} must be 1..127 and no drive's")
-        for joint in self._joints:
-            if joint.heartbeat_consumer_ms and joint.heartbeat_consumer_ms <= heartbeat_ms:
-                raise ConfigurationError(
-                    f"joint {joint.name!r}: heartbeat_consumer_ms {joint.heartbeat_consumer_ms} must exceed "
-                    f"the host's heartbeat period {heartbeat_ms} ms"
-                )
+        check_bus_options(name, self._joints, heartbeat_ms, master_node_id)
         self.name = name
         self.joint_names = tuple(j.name for j in self._joints)
         self.counters = BusCounters()
         self._bus = bus
         self._sink = frame_sink
-        self._sdo_timeout = sdo_timeout
         self._heartbeat_ms = heartbeat_ms
         if sync not in SYNC_MODES:
             raise ConfigurationError(f"bus {name}: sync must be one of {', '.join(SYNC_MODES)}, got {sync!r}")
@@ -159,10 +85,13 @@ class Cia402Bus:
         self._sync_ahead = sync == "ahead"
         self._master_id = master_node_id
         self._eds = str(Path(eds_path) if eds_path is not None else DEFAULT_EDS_PATH)
-        self._network = _HostNetwork(self)
-        self._nodes = tuple(_HostNode(j.node_id, self._eds, self._pump, sdo_timeout) for j in self._joints)
+        self._network = HostNetwork(bus, self._send)
+        self._nodes = tuple(HostNode(j.node_id, self._eds, self._pump, sdo_timeout) for j in self._joints)
         for node in self._nodes:
             self._network.add_node(node)
+        self._sdo = tuple(
+            DriveSdo(j, node, sdo_timeout=sdo_timeout, eds=self._eds) for j, node in zip(self._joints, self._nodes)
+        )
         n = len(self._joints)
         self._status = [DriveStatus(joint=j.name, node_id=j.node_id) for j in self._joints]
         self._state: list[State402 | None] = [None] * n
@@ -239,36 +168,15 @@ class Cia402Bus:
         if state == self._state[i]:
             return
         self._state[i] = state
-        status = self._status[i]
-        status.state = state.label
-        if state in (State402.FAULT, State402.FAULT_REACTION_ACTIVE):
-            status.fault = True
-            status.fault_text = status.fault_text or f"drive reports {state.label}"
-            if status.lifecycle != DriveLifecycle.FINALIZED:
-                status.lifecycle = DriveLifecycle.FAULT
-        elif status.lifecycle == DriveLifecycle.ACTIVE and state != State402.OPERATION_ENABLED:
-            status.fault = True
-            status.fault_text = f"drive left OPERATION ENABLED: now {state.label}"
-            status.lifecycle = DriveLifecycle.FAULT
+        on_state_change(self._status[i], state)
 
     def _on_emcy(self, i: int, frame: codec.EmcyFrame) -> None:
         self.counters.emcy += 1
-        status = self._status[i]
-        status.last_error_code = frame.code
-        if frame.is_reset:
-            if self._state[i] not in (State402.FAULT, State402.FAULT_REACTION_ACTIVE):
-                status.fault, status.fault_text = False, ""
-        else:
-            status.fault = True
-            status.fault_text = f"EMCY 0x{frame.code:04X} {frame.text} (register 0x{frame.register:02X})"
+        on_emcy(self._status[i], frame, self._state[i])
 
     def _on_heartbeat(self, i: int, state: NmtState) -> None:
         self._nmt[i] = state
-        status = self._status[i]
-        if status.lifecycle == DriveLifecycle.ACTIVE and state != NmtState.OPERATIONAL:
-            status.fault = True
-            status.fault_text = "drive rebooted (boot-up)" if state == NmtState.BOOT_UP else f"drive NMT {state.name}"
-            status.lifecycle = DriveLifecycle.FAULT
+        on_heartbeat(self._status[i], state)
 
     def _pump(self, done: Callable[[], bool], deadline: float) -> bool:
         """Receive and dispatch frames until done() or the deadline (start-up / SDO only)."""
@@ -290,48 +198,13 @@ class Cia402Bus:
 
     # --- SDO ---------------------------------------------------------------------------
 
-    @contextmanager
-    def _sdo_errors(self, i: int, action: str) -> Iterator[None]:
-        joint, client = self._joints[i], self._nodes[i].sdo
-        try:
-            yield
-        except SdoAbortedError as err:
-            index, sub = client.last_object
-            text = SdoAbortedError.CODES.get(err.code, "unknown abort code")
-            raise ConfigurationError(
-                f"node {joint.node_id} ({joint.name}): SDO {action} of object 0x{index:04X}:{sub:02X} "
-                f"aborted with 0x{err.code:08X} ({text})"
-            ) from err
-        except SdoCommunicationError as err:
-            index, sub = client.last_object
-            raise DriveTimeoutError(
-                f"node {joint.node_id} ({joint.name}): no SDO response for object 0x{index:04X}:{sub:02X} "
-                f"within {self._sdo_timeout} s ({action})"
-            ) from err
-
-    def _variable(self, i: int, index: int, subindex: int) -> SdoVariable:
-        joint = self._joints[i]
-        try:
-            obj = self._nodes[i].sdo[index]
-            return obj if isinstance(obj, SdoVariable) else obj[subindex]
-        except KeyError:
-            raise ConfigurationError(
-                f"node {joint.node_id} ({joint.name}): object 0x{index:04X}:{subindex:02X} is not in {self._eds}"
-            ) from None
-
     def read_object(self, joint: int | str, index: int, subindex: int = 0) -> int:
         """SDO upload (start-up / commissioning; not for the cyclic path)."""
-        i = self._index(joint)
-        var = self._variable(i, index, subindex)
-        with self._sdo_errors(i, "read"):
-            return var.raw
+        return self._sdo[self._index(joint)].read(index, subindex)
 
     def write_object(self, joint: int | str, index: int, subindex: int, value: int) -> None:
         """SDO download (start-up / commissioning; not for the cyclic path)."""
-        i = self._index(joint)
-        var = self._variable(i, index, subindex)
-        with self._sdo_errors(i, "write"):
-            var.raw = value
+        self._sdo[self._index(joint)].write(index, subindex, value)
 
     def _index(self, joint: int | str) -> int:
         if isinstance(joint, int) and 0 <= joint < len(self._joints):
@@ -355,7 +228,7 @@ class Cia402Bus:
         self._started = True
         try:
             for i in range(len(self._joints)):
-                self._configure(i)
+                configure_drive(self._sdo[i], heartbeat_ms=self._heartbeat_ms, master_id=self._master_id)
                 self._status[i].lifecycle = DriveLifecycle.INACTIVE
         except BaseException:
             self.stop()
@@ -374,7 +247,11 @@ class Cia402Bus:
             for node in self._nodes:
                 node.nmt.send_command(NmtCommand.START)
             self._maybe_heartbeat()
-            self._enable_all(deadline)
+            enable_all(
+                self._sdo, self._rpdo_ids, deadline, send=self._send, on_statusword=self._on_statusword,
+                heartbeat=self._maybe_heartbeat, timeout_single=self.TIMEOUT_SWITCH_STATE_SINGLE,
+                timeout_fault=self.TIMEOUT_RESET_FAULT,
+            )
         except BaseException:
             self.stop()
             raise
@@ -384,110 +261,6 @@ class Cia402Bus:
         self._active = True
         if self._pipelined or self._sync_ahead:
             self._sync()  # the first cycle reads the answers to this one
-
-    def _configure(self, i: int) -> None:
-        joint, node = self._joints[i], self._nodes[i]
-        node.nmt.send_command(NmtCommand.ENTER_PRE_OPERATIONAL)
-        device_type = self.read_object(i, Od.DEVICE_TYPE)
-        if device_type & 0xFFFF != codec.DEVICE_PROFILE_402:
-            raise ConfigurationError(
-                f"node {joint.node_id} ({joint.name}): 0x1000 device type 0x{device_type:08X} is not CiA 402"
-            )
-        rated = self.read_object(i, Od.RATED_TORQUE)
-        if rated != joint.rated_torque_mnm:
-            raise ConfigurationError(
-                f"node {joint.node_id} ({joint.name}): 0x6076 rated torque is {rated} mN·m, "
-                f"the joint's scaling says {joint.rated_torque_mnm} mN·m"
-            )
-        self.write_object(i, Od.MODES_OF_OPERATION, 0, codec.MODE_CST)
-        self.write_object(i, Od.TARGET_TORQUE, 0, 0)
-        if joint.max_torque_permille is not None:
-            self.write_object(i, Od.MAX_TORQUE, 0, joint.max_torque_permille)
-        self._map_pdos(i)
-        self.write_object(i, Od.PRODUCER_HEARTBEAT_TIME, 0, self._heartbeat_ms)
-        consumer = (self._master_id << 16) | joint.heartbeat_consumer_ms if joint.heartbeat_consumer_ms else 0
-        self.write_object(i, Od.CONSUMER_HEARTBEAT_TIME, 1, consumer)
-        if Od.ABORT_CONNECTION_OPTION in node.object_dictionary:
-            self.write_object(i, Od.ABORT_CONNECTION_OPTION, 0, joint.abort_connection_option)
-
-    def _map_pdos(self, i: int) -> None:
-        joint, node = self._joints[i], self._nodes[i]
-        wanted = {
-            ("rpdo", 1): (codec.RPDO1_MAPPING, codec.RPDO1_TRANSMISSION, joint.rpdo_watchdog_ms),
-            ("tpdo", 1): (codec.TPDO1_MAPPING, codec.TPDO1_TRANSMISSION, None),
-            ("tpdo", 2): (codec.TPDO2_MAPPING, codec.TPDO2_TRANSMISSION, None),
-        }
-        with self._sdo_errors(i, "PDO mapping write"):
-            for kind, maps in (("rpdo", node.rpdo), ("tpdo", node.tpdo)):
-                for number, pdo in maps.map.items():
-                    pdo.cob_id = pdo.predefined_cob_id
-                    pdo.clear()
-                    spec = wanted.get((kind, number))
-                    pdo.enabled = spec is not None
-                    if spec is not None:
-                        entries, pdo.trans_type, pdo.event_timer = spec
-                        for entry in entries:
-                            pdo.add_variable(entry.index, entry.subindex, entry.bits)
-                    pdo.save()
-        for (kind, number), (entries, trans_type, event_timer) in wanted.items():
-            base = 0x1400 if kind == "rpdo" else 0x1800
-            cob = codec.cob_id(CobBase.RPDO1 if kind == "rpdo" else CobBase.TPDO1, joint.node_id) + (number - 1) * 0x100
-            self._verify_pdo(i, f"{kind.upper()}{number}", base + number - 1, cob, trans_type, entries, event_timer)
-
-    def _verify_pdo(self, i, label, comm, cob, trans_type, entries, event_timer) -> None:
-        """Read a PDO's parameters back: a drive that silently ignored a write is caught here."""
-        joint = self._joints[i]
-        mapping = comm + 0x200
-        got_cob = self.read_object(i, comm, 1)
-        got_type = self.read_object(i, comm, 2)
-        got_entries = tuple(
-            MappingEntry.from_raw(self.read_object(i, mapping, s))
-            for s in range(1, self.read_object(i, mapping, 0) + 1)
-        )
-        got_timer = self.read_object(i, comm, 5) if event_timer is not None else None
-        if (got_cob & 0x7FF, bool(got_cob & PDO_NOT_VALID), got_type, got_entries, got_timer) != (
-            cob, False, trans_type, tuple(entries), event_timer
-        ):
-            raise ConfigurationError(
-                f"node {joint.node_id} ({joint.name}): {label} (objects 0x{comm:04X}/0x{mapping:04X}) does not "
-                f"read back as written: COB-ID 0x{got_cob:08X}, type {got_type}, timer {got_timer}, "
-                f"mapping {[hex(e.raw) for e in got_entries]}; expected COB-ID 0x{cob:03X} valid, type "
-                f"{trans_type}, timer {event_timer}, mapping {[hex(e.raw) for e in entries]}"
-            )
-
-    def _enable_all(self, deadline: float) -> None:
-        """Walk every drive to OPERATION ENABLED: RPDO1 (cw, 0) + SYNC, statusword by SDO."""
-        n = len(self._joints)
-        sent = [0] * n
-        since = [time.monotonic()] * n
-        seen: list[State402 | None] = [None] * n
-        while True:
-            for i in range(n):
-                statusword = self.read_object(i, Od.STATUSWORD)
-                try:
-                    state = decode_state(statusword)
-                except ProtocolDecodeError as err:
-                    joint = self._joints[i]
-                    raise ConfigurationError(f"node {joint.node_id} ({joint.name}): {err}") from err
-                self._on_statusword(i, statusword)
-                if state != seen[i]:
-                    seen[i], since[i] = state, time.monotonic()
-            if all(s == State402.OPERATION_ENABLED for s in seen):
-                return
-            now = time.monotonic()
-            for i, state in enumerate(seen):
-                assert state is not None
-                limit = self.TIMEOUT_RESET_FAULT if state == State402.FAULT else self.TIMEOUT_SWITCH_STATE_SINGLE
-                if state != State402.OPERATION_ENABLED and (now - since[i] > limit or now > deadline):
-                    joint = self._joints[i]
-                    raise DriveTimeoutError(
-                        f"node {joint.node_id} ({joint.name}): stuck in {state.label} for "
-                        f"{now - since[i]:.2f} s while enabling (last controlword 0x{sent[i]:04X})"
-                    )
-                sent[i] = next_controlword(state, State402.OPERATION_ENABLED, sent[i])
-                self._send(self._rpdo_ids[i], codec.encode_rpdo1(sent[i], 0))
-            self._send(codec.Broadcast.SYNC, codec.encode_sync())
-            self._maybe_heartbeat()
 
     # --- cyclic ------------------------------------------------------------------------
 
