@@ -210,13 +210,19 @@ class TelemetryPublisher:
         for bus, status in (buses or {}).items():
             self.publish_bus_status(bus, status, stamp_ns)
 
+    @property
+    def publishers(self) -> tuple[zenoh.Publisher, ...]:
+        """Every publisher declared so far. Zenoh routes a new publisher asynchronously: what it
+        puts before it matches a subscriber is lost, so a caller that must not miss the first
+        samples waits on their ``matching_status`` / matching listeners."""
+        return (self._state, self._control, self._timing, self._events, *self._drives.values(), *self._buses.values())
+
     def close(self) -> None:
         """Undeclare the publishers (idempotent). The session stays open: its owner closes it."""
         if self._closed:
             return
         self._closed = True
-        for publisher in (self._state, self._control, self._timing, self._events,
-                          *self._drives.values(), *self._buses.values()):
+        for publisher in self.publishers:
             try:
                 publisher.undeclare()
             except zenoh.ZError:

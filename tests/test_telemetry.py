@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import queue
 import threading
-import time
 
 import pytest
 import zenoh
@@ -21,10 +20,18 @@ JOINTS = ["j1", "j2", "j3"]
 TIMEOUT = 10.0
 
 
+def _patient_drop(config: zenoh.Config) -> zenoh.Config:
+    """Let a DROP put wait up to 2 s for a free batch instead of 1 ms: these tests check what is
+    published, not congestion, and on a loaded machine Zenoh's tx thread can be off the CPU for
+    longer than 1 ms while both of a priority's batches are in flight (zenoh#847)."""
+    config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "2000000")
+    return config
+
+
 @pytest.fixture
 def sessions():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    pub = zenoh.open(make_zenoh_config(listen=[endpoint]))
+    pub = zenoh.open(_patient_drop(make_zenoh_config(listen=[endpoint])))
     sub = zenoh.open(make_zenoh_config(connect=[endpoint]))
     yield pub, sub
     sub.close()
@@ -41,16 +48,20 @@ def _subscribe(session: zenoh.Session, key: str) -> "queue.Queue[tuple[str, dict
     return q
 
 
-def _wait_matching(publisher_session: zenoh.Session, key: str) -> None:
-    """Wait until the subscriber's declaration reached the publisher (routing is asynchronous)."""
-    probe = publisher_session.declare_publisher(key)
-    matched = threading.Event()
-    listener = probe.declare_matching_listener(lambda status: status.matching and matched.set())
-    try:
-        assert probe.matching_status or matched.wait(TIMEOUT), f"no subscriber matched {key}"
-    finally:
-        listener.undeclare()
-        probe.undeclare()
+def _wait_matched(tp: TelemetryPublisher, subscribed: str) -> None:
+    """Wait until every publisher of ``tp`` that the subscription covers matches it: routing is
+    asynchronous, and what a new publisher puts before it matches is lost (another publisher of
+    the same key having matched is not enough: seen under load)."""
+    for publisher in tp.publishers:
+        if not zenoh.KeyExpr(subscribed).intersects(publisher.key_expr):
+            continue
+        matched = threading.Event()
+        listener = publisher.declare_matching_listener(lambda status: status.matching and matched.set())
+        try:
+            assert publisher.matching_status.matching or matched.wait(TIMEOUT), \
+                f"no subscriber matched {publisher.key_expr}"
+        finally:
+            listener.undeclare()
 
 
 def test_default_config_is_loopback_only_and_quiet():
@@ -95,8 +106,8 @@ def test_key_layout_is_versioned_and_validated():
 def test_subscriber_receives_state_control_timing_on_the_decimation_grid(sessions):
     pub_s, sub_s = sessions
     q = _subscribe(sub_s, keys.everything("arm"))
-    _wait_matching(pub_s, keys.state("arm"))
     tp = TelemetryPublisher(pub_s, "arm", JOINTS, decimation=10)
+    _wait_matched(tp, keys.everything("arm"))
     records = make_cycles(100, len(JOINTS))
     for start in range(0, 100, 5):  # batches of 5, as the sink's consumer would hand them
         tp.publish_cycles(records[start:start + 5])
@@ -125,28 +136,19 @@ def test_subscriber_receives_state_control_timing_on_the_decimation_grid(session
 def test_events_are_never_decimated_and_status_has_its_own_keys(sessions):
     pub_s, sub_s = sessions
     q = _subscribe(sub_s, keys.everything("arm"))
-    _wait_matching(pub_s, keys.events("arm"))
     tp = TelemetryPublisher(pub_s, "arm", JOINTS, decimation=1000, bus_names=["can0"])
+    _wait_matched(tp, keys.everything("arm"))
     for i in range(20):
         tp.publish_event("warning" if i % 2 else LogLevel.ERROR, "hil.test", f"event {i}", 1000 + i)
+    tp.publish_status(stamp_ns=5, drives={"j2": {"state": "OPERATION_ENABLED", "statusword": 0x1237}},
+                      buses={"can0": {"load": 0.42, "tx": 10}})
     events, status = [], {}
-    while len(events) < 20:  # reliable and BLOCK: every event arrives, in order
+    while len(events) < 20 or len(status) < 2:
         key, payload = q.get(timeout=TIMEOUT)
         if key.endswith("/events"):
             events.append(payload)
-    # Status is best effort with congestion control DROP, so a loaded machine may drop one put;
-    # the service republishes it every status period, and so does this test until both arrive.
-    deadline = time.monotonic() + TIMEOUT
-    while len(status) < 2:
-        assert time.monotonic() < deadline, f"status never arrived, got {sorted(status)}"
-        tp.publish_status(stamp_ns=5, drives={"j2": {"state": "OPERATION_ENABLED", "statusword": 0x1237}},
-                          buses={"can0": {"load": 0.42, "tx": 10}})
-        try:
-            while len(status) < 2:
-                key, payload = q.get(timeout=0.5)
-                status[key] = payload
-        except queue.Empty:
-            continue
+        else:
+            status[key] = payload
     assert [e["message"] for e in events] == [f"event {i}" for i in range(20)]
     assert events[1]["level"] == 3 and events[1]["level_name"] == "WARNING" and events[0]["level"] == 4
     assert status["hil/@v1/arm/drive/j2"]["statusword"] == 0x1237
@@ -158,8 +160,8 @@ def test_events_are_never_decimated_and_status_has_its_own_keys(sessions):
 def test_non_finite_values_are_sent_as_null(sessions):
     pub_s, sub_s = sessions
     q = _subscribe(sub_s, keys.state("arm"))
-    _wait_matching(pub_s, keys.state("arm"))
     tp = TelemetryPublisher(pub_s, "arm", JOINTS, decimation=1)
+    _wait_matched(tp, keys.state("arm"))
     rec = make_cycles(1, len(JOINTS))
     rec["tau_meas"][0, 1] = float("nan")
     tp.publish_cycles(rec)
