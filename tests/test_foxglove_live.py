@@ -237,6 +237,8 @@ def test_old_subprotocol_alone_is_refused_and_server_stops_with_the_sink():
             socket.create_connection(("127.0.0.1", port), timeout=1).close()
         except (ConnectionRefusedError, TimeoutError):  # closed, or no longer accepting
             break
+        except ConnectionResetError:  # queued on the listener as it closed: try again
+            pass
         assert time.monotonic() < deadline, f"port {port} still accepts connections after the sink closed"
 
 

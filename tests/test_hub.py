@@ -119,7 +119,7 @@ def test_virtual_timing_load_accounting_is_exact(sock: str, buses: list[HubBus])
         for m in frames:
             tx.send(m)
         got = recv_n(rx, len(frames))
-        stats = hub.stats()
+    stats = hub.stats()  # after stop: exact (a receiver can hold a frame before the hub counts it)
     expected_t = 0.0
     for sent, m in zip(frames, got):
         assert m.arbitration_id == sent.arbitration_id
