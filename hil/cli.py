@@ -49,7 +49,8 @@ def _add_common(p: argparse.ArgumentParser, *, clock: bool = True) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from hil.demo import DemoOptions, print_summary, run_demo
+    from hil.demo import DemoOptions, run_demo
+    from hil.demo_summary import print_summary
 
     cfg = _config(args)
     console = Console(stderr=True)

@@ -18,9 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
-
 from hil.config import HilConfig
+from hil.demo_summary import demo_result, killed_summary
 from hil.errors import HilError
 from hil.procs import Child
 from hil.service import run_dir
@@ -300,27 +299,6 @@ class ProcessFaultInjector:
         self._resume()
 
 
-def killed_summary(cfg: HilConfig, out: Path) -> dict[str, Any]:
-    """What can be said of a controller killed -9: its recording, read up to the last chunk."""
-    from hil.readback import read_run
-
-    rec = read_run(str(out / "run.mcap"))  # every part, the last one up to its last chunk
-    c = rec.cycles
-    late_us = c["late_ns"] / 1000.0 if c.size else np.zeros(1)
-    return {
-        "stop_reason": "KILLED", "stop_detail": "the controller was killed (SIGKILL)",
-        "loop": {"rate_hz": cfg.controller.rate_hz, "cycles": int(c.size),
-                 "late_us_p50": float(np.percentile(late_us, 50)), "late_us_p99": float(np.percentile(late_us, 99)),
-                 "late_us_max": float(late_us.max()), "missed": int(c["overrun"].sum()) if c.size else 0,
-                 "compute_us_p50": float(np.percentile(c["compute_ns"], 50) / 1000.0) if c.size else 0.0,
-                 "missing_frames": int(c["missing"].sum()) if c.size else 0},
-        "bus": {"load": float("nan"), "frames_tx": int(np.count_nonzero(rec.frames["tx"] == 1)),
-                "frames_rx": int(np.count_nonzero(rec.frames["tx"] == 0))},
-        "recording": str(out / "run.mcap"), "recording_complete": rec.complete,
-        "telemetry": None,
-    }
-
-
 class DemoError(HilError):
     """A demo child process failed; the message quotes its log."""
 
@@ -328,84 +306,3 @@ class DemoError(HilError):
 def _tail(child: Child) -> str:
     lines = child.stderr_text().strip().splitlines()[-15:]
     return (":\n    " + "\n    ".join(lines)) if lines else ""
-
-
-def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str, Any]) -> dict[str, Any]:
-    """The --json object: per-joint metrics from the recording, loop, bus, recording, telemetry."""
-    from controller.metrics import compute_metrics
-    from hil.readback import read_run
-
-    joints: list[dict[str, Any]] = []
-    recording = summary.get("recording")
-    # the scenario's steady window (t > 2 s) does not exist in a short run: use its second half
-    steady_after = cfg.scenario.steady_after_s
-    if opts.duration_s < steady_after + 0.5:
-        steady_after = opts.duration_s / 2
-    metrics: dict[str, Any] = {}
-    rec = read_run(recording) if recording and Path(recording).exists() else None
-    if rec is not None and rec.cycles.size >= 2:
-        c = rec.cycles
-        metrics = compute_metrics(c["t"], c["e"], c["tau_cmd"], c["k"], steady_after_s=steady_after)
-        for i, name in enumerate(cfg.joint_names):
-            joints.append({"name": name, "rms_err_ss": metrics["rms_err_ss"][i], "max_err_ss": metrics["max_err_ss"][i],
-                           "tv_per_s": metrics["tv_per_s"][i], "K_mean_ss": metrics["K_mean_ss"][i]})
-    loop = summary["loop"]
-    bus = dict(summary["bus"])
-    hub_loads = []
-    hub_faults: dict[str, dict[str, int]] = {}
-    for b in cfg.buses:
-        hub_stats = out / f"hub-{b.name}.json"
-        if hub_stats.exists():
-            stats = json.loads(hub_stats.read_text())
-            if stats.get("fault_config"):
-                hub_faults[b.name] = dict(stats.get("faults", {}))
-            if "load" in stats and stats.get("timing") == "realtime":  # a virtual clock is always busy
-                hub_loads.append(stats["load"])
-    return {
-        "robot": cfg.robot,
-        "scenario": cfg.scenario.name,
-        "controller": cfg.controller.name,
-        "clock": opts.clock,
-        "joints": joints,
-        "steady_after_s": steady_after,
-        "metrics": metrics,
-        "loop": {k: loop[k] for k in ("rate_hz", "cycles", "late_us_p50", "late_us_p99", "late_us_max", "missed")}
-        | {"compute_us_p50": loop["compute_us_p50"], "missing_frames": loop["missing_frames"]},
-        "bus": {"load": bus["load"], "loads": bus.get("loads"), "frames_tx": bus["frames_tx"], "frames_rx": bus["frames_rx"],
-                "hub_load": hub_loads or None, "counters": bus.get("counters"),
-                "injected": hub_faults or None},
-        "recording": recording,
-        "recording_parts": json.loads(rec.metadata["hil.recording.parts"]["paths"])
-        if rec is not None and "hil.recording.parts" in rec.metadata else [recording] if rec is not None else [],
-        "recording_cycles": int(rec.cycles.size) if rec is not None else 0,
-        "telemetry": summary.get("telemetry"),
-        "stop_reason": summary.get("stop_reason"),
-        "stop_detail": summary.get("stop_detail"),
-        "recording_complete": summary.get("recording_complete", True),
-    }
-
-
-def print_summary(result: dict[str, Any], console: Any) -> None:
-    from rich.table import Table
-
-    table = Table(title=f"{result['robot']} · {result['scenario']} · {result['controller']} · {result['clock']}")
-    for col in ("joint", "rms err ss [rad]", "max err ss [rad]", "TV [N·m/s]", "K mean ss"):
-        table.add_column(col, justify="right")
-    for j in result["joints"]:
-        table.add_row(j["name"], f"{j['rms_err_ss']:.4f}", f"{j['max_err_ss']:.4f}", f"{j['tv_per_s']:.2f}",
-                      f"{j['K_mean_ss']:.2f}")
-    console.print(table)
-    lp, bus = result["loop"], result["bus"]
-    console.print(f"loop   {lp['cycles']} cycles at {lp['rate_hz']:g} Hz · wake late p50 {lp['late_us_p50']:.0f} µs, "
-                  f"p99 {lp['late_us_p99']:.0f} µs, max {lp['late_us_max']:.0f} µs · missed {lp['missed']} · "
-                  f"missing frames {lp['missing_frames']} · compute p50 {lp['compute_us_p50']:.0f} µs")
-    console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
-    parts = len(result.get("recording_parts") or ())
-    more = f" and {parts - 1} more part(s) (hil.recording_parts)" if parts > 1 else ""
-    console.print(f"record {result['recording']}{more}")
-    if result.get("telemetry"):
-        default = result.get("zenoh_listen") in (None, "tcp/127.0.0.1:7447")
-        watch = "uv run hil monitor" + ("" if default else f" --connect {result['zenoh_listen']}")
-        console.print(f"zenoh  {result['telemetry']}/**  (watch with: {watch})")
-    if result.get("exit_code"):
-        console.print(f"[red]stopped: {result.get('stop_reason')}: {result.get('error', '')}[/]")
