@@ -176,7 +176,8 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
     frames = rec.frames
     order = np.argsort(frames["cycle"], kind="stable")
     frames = frames[order]
-    frame_cycles = frames["cycle"]
+    # contiguous and int64: searchsorted on the strided, uint64 field would copy and cast it per cycle (O(n²))
+    frame_cycles = frames["cycle"].astype(np.int64)
     cycles = rec.cycles
     if not rec.complete and len(frames):
         # a torn last chunk may hold part of the last cycles' frames: compare only cycles a
