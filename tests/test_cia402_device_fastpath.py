@@ -23,6 +23,8 @@ from drivers.cia402.statemachine import State402
 from drivers.scaling import JointScaling
 from virtual_bus.cia402_device import Cia402DeviceGroup, _compile_fast, _Drive, _Pdo
 
+from _cia402_rig import virtual_pair
+
 SCALING = JointScaling(gear_ratio=10.0, counts_per_rev=16384, rated_torque_nm=1.0)
 #: PDO-mappable objects of the EDS, as (index, bits)
 LIVE_TX = [(0x1001, 8), (0x603F, 16), (0x6040, 16), (0x6041, 16), (0x6061, 8), (0x6064, 32), (0x606C, 32),
@@ -32,12 +34,7 @@ STORED_TX = [(0x6060, 8), (0x6072, 16)]
 
 @pytest.fixture
 def buses() -> Iterator[tuple[can.BusABC, can.BusABC]]:
-    channel = f"fastpath-{uuid.uuid4().hex}"
-    host = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    device = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    yield host, device
-    host.shutdown()
-    device.shutdown()
+    yield from virtual_pair()
 
 
 class Step:

@@ -1,248 +1,27 @@
-"""CiA 402 over real python-can virtual buses: emulated drive, host Cia402Bus, canopen master."""
+"""The host's Cia402Bus against the emulated CiA 402 drives over real python-can virtual buses:
+start-up, cycling, faults, SDO and mapping errors, heartbeats (the drives alone: test_cia402_device)."""
 from __future__ import annotations
 
-import threading
 import time
-import uuid
 from pathlib import Path
 from typing import Callable, Iterator
 
 import can
-import canopen
 import numpy as np
 import pytest
 
 from drivers.base import DriveLifecycle
-from drivers.cia402 import DEFAULT_EDS_PATH, Cia402Bus, Cia402Joint
-from drivers.cia402 import codec
-from drivers.cia402.codec import NmtCommand, NmtState
-from drivers.cia402.statemachine import State402, decode_state
+from drivers.cia402 import DEFAULT_EDS_PATH, Cia402Bus
+from drivers.cia402.codec import NmtState
 from drivers.errors import ConfigurationError, DriveError, DriveTimeoutError
-from drivers.scaling import JointScaling
 from virtual_bus.cia402_device import Cia402DeviceGroup
 
-S = State402
-SCALINGS = [
-    JointScaling(gear_ratio=100.0, counts_per_rev=4096, rated_torque_nm=0.5),
-    JointScaling(gear_ratio=50.0, counts_per_rev=16384, rated_torque_nm=1.2),
-    JointScaling(gear_ratio=9.0, counts_per_rev=1 << 17, rated_torque_nm=0.25),
-]
-
-
-def make_joints(node_ids=(1, 2, 3), **kw) -> list[Cia402Joint]:
-    return [Cia402Joint(f"j{i}", n, SCALINGS[i % 3], **kw) for i, n in enumerate(node_ids)]
+from _cia402_rig import S, SCALINGS, DeviceRunner, make_joints, plant_formula, virtual_pair
 
 
 @pytest.fixture
 def buses() -> Iterator[tuple[can.BusABC, can.BusABC]]:
-    """(host side, device side) of one fresh virtual channel."""
-    channel = f"cia402-{uuid.uuid4().hex}"
-    host = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    device = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    yield host, device
-    host.shutdown()
-    device.shutdown()
-
-
-def msg(can_id: int, data: bytes = b"") -> can.Message:
-    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
-
-
-class DeviceRunner:
-    """Pumps the device bus in a thread: SYNC -> set_state(plant(k)) + on_sync, else handle."""
-
-    def __init__(self, group: Cia402DeviceGroup, bus: can.BusABC, plant: Callable[[int], tuple]) -> None:
-        self.group, self.bus, self.plant = group, bus, plant
-        self.cond = threading.Condition()
-        self.syncs = 0
-        self.last_state: tuple[np.ndarray, np.ndarray] | None = None
-        self.error: BaseException | None = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def __enter__(self) -> "DeviceRunner":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
-        assert not self._thread.is_alive()
-        if self.error is not None and exc[0] is None:
-            raise self.error
-
-    def _run(self) -> None:
-        try:
-            next_poll = time.monotonic()
-            while not self._stop.is_set():
-                frame = self.bus.recv(min(max(next_poll - time.monotonic(), 0.0), 0.01))
-                now = time.monotonic()
-                with self.cond:
-                    if frame is not None:
-                        if self.group.is_sync(frame):
-                            self.syncs += 1
-                            self.last_state = self.plant(self.syncs)
-                            self.group.set_state(*self.last_state)
-                            self.group.on_sync(now)
-                        else:
-                            self.group.handle(frame, now)
-                    next_poll = self.group.poll(now)
-                    self.cond.notify_all()
-        except BaseException as err:  # surfaced in wait_for / __exit__
-            self.error = err
-
-    def wait_for(self, predicate: Callable[[Cia402DeviceGroup], bool], timeout: float = 2.0) -> None:
-        with self.cond:
-            ok = self.cond.wait_for(lambda: self.error is not None or predicate(self.group), timeout)
-        if self.error is not None:
-            raise self.error
-        assert ok, "condition on the emulated drives not reached in time"
-
-
-def plant_formula(k: int) -> tuple[np.ndarray, np.ndarray]:
-    q = np.array([0.3 * np.sin(0.01 * k), -1.0 + 0.001 * k, 2.5])
-    dq = np.array([0.003 * np.cos(0.01 * k), 0.1, -0.7])
-    return q, dq
-
-
-# --- emulated drive, stepped by hand on the caller's clock ----------------------------------
-
-
-class Stepper:
-    """Feeds every frame the 'host' bus sent to the group, on an explicit clock."""
-
-    def __init__(self, host: can.BusABC, device: can.BusABC, group: Cia402DeviceGroup) -> None:
-        self.host, self.device, self.group = host, device, group
-        self.now = 0.0
-
-    def send(self, can_id: int, data: bytes = b"") -> None:
-        self.host.send(msg(can_id, data))
-        while (frame := self.device.recv(0.0)) is not None:
-            if self.group.is_sync(frame):
-                self.group.on_sync(self.now)
-            else:
-                self.group.handle(frame, self.now)
-
-    def replies(self) -> list[can.Message]:
-        out = []
-        while (frame := self.host.recv(0.0)) is not None:
-            out.append(frame)
-        return out
-
-    def statusword(self, node: int) -> int:
-        self.replies()
-        self.send(0x600 + node, bytes.fromhex("4041600000000000"))  # SDO expedited upload 0x6041:00
-        (reply,) = [r for r in self.replies() if r.arbitration_id == 0x580 + node]
-        assert reply.data[:4] == bytes.fromhex("4b416000")  # 2-byte expedited upload response
-        return int.from_bytes(reply.data[4:6], "little")
-
-    def write(self, node: int, index: int, sub: int, data: bytes) -> bytes:
-        command = {1: 0x2F, 2: 0x2B, 4: 0x23}[len(data)]
-        self.replies()
-        self.send(0x600 + node, bytes([command]) + index.to_bytes(2, "little") + bytes([sub]) + data.ljust(4, b"\0"))
-        (reply,) = [r for r in self.replies() if r.arbitration_id == 0x580 + node]
-        return bytes(reply.data)
-
-    def command(self, node: int, controlword: int, torque: int = 0) -> None:
-        self.send(0x200 + node, codec.encode_rpdo1(controlword, torque))
-        self.send(0x080)
-
-
-def test_emulated_drive_state_machine_over_the_bus(buses) -> None:
-    host, device = buses
-    group = Cia402DeviceGroup(device, make_joints((4,)))
-    step = Stepper(host, device, group)
-    assert [(r.arbitration_id, bytes(r.data)) for r in step.replies()] == [(0x704, b"\x00")]  # boot-up
-    assert step.write(4, 0x6060, 0, b"\x0a") == bytes.fromhex("6060600000000000")  # CST, SDO ack
-    step.send(0x000, codec.encode_nmt(NmtCommand.START, 4))
-    assert group.nmt_state_of(0) == NmtState.OPERATIONAL
-    assert step.statusword(4) == 0x0640
-    expected = [(0x06, 0x0631, S.READY_TO_SWITCH_ON), (0x07, 0x0633, S.SWITCHED_ON), (0x0F, 0x0637, S.OPERATION_ENABLED)]
-    for controlword, statusword, state in expected:
-        step.command(4, controlword, 200)
-        assert step.statusword(4) == statusword and decode_state(statusword) == state
-    step.command(4, 0x0F, 200)
-    assert group.torques()[0] == SCALINGS[0].permille_to_torque(200)
-    step.command(4, 0x02)  # quick stop
-    assert decode_state(step.statusword(4)) == S.QUICK_STOP_ACTIVE and group.torques()[0] == 0.0
-    step.command(4, 0x00)
-    assert decode_state(step.statusword(4)) == S.SWITCH_ON_DISABLED
-    for controlword in (0x06, 0x07, 0x0F):
-        step.command(4, controlword, 100)
-    assert group.state_of("j0") == S.OPERATION_ENABLED
-    step.replies()
-    group.inject_fault("j0", 0x2310)
-    emcy = [codec.decode_emcy(r.arbitration_id, r.data) for r in step.replies() if r.arbitration_id == 0x84]
-    assert [(e.code, e.register) for e in emcy] == [(0x2310, 0x03)]
-    assert step.statusword(4) == 0x0608 and group.torques()[0] == 0.0
-    step.command(4, 0x0F)  # not a fault reset
-    assert group.state_of(0) == S.FAULT
-    step.replies()
-    step.command(4, 0x80)  # rising edge of bit 7
-    resets = [codec.decode_emcy(r.arbitration_id, r.data) for r in step.replies() if r.arbitration_id == 0x84]
-    assert [e.code for e in resets] == [0x0000]  # error reset
-    assert decode_state(step.statusword(4)) == S.SWITCH_ON_DISABLED
-    step.command(4, 0x80)
-    assert group.state_of(0) == S.SWITCH_ON_DISABLED
-
-
-def test_rpdo_watchdog_trips_on_the_callers_clock(buses) -> None:
-    host, device = buses
-    group = Cia402DeviceGroup(device, make_joints((2,)))
-    step = Stepper(host, device, group)
-    step.write(2, 0x6060, 0, b"\x0a")
-    assert step.write(2, 0x1400, 5, (50).to_bytes(2, "little"))[0] == 0x60  # RPDO1 deadline 50 ms
-    step.send(0x000, codec.encode_nmt(NmtCommand.START, 2))
-    for controlword in (0x06, 0x07, 0x0F, 0x0F):
-        step.command(2, controlword, 400)
-    assert group.torques()[0] == SCALINGS[0].permille_to_torque(400) != 0.0
-    step.replies()
-    step.now = 1.0
-    step.command(2, 0x0F, 400)  # last RPDO at t = 1.0
-    assert group.poll(1.049) <= 1.05
-    assert group.state_of(0) == S.OPERATION_ENABLED
-    group.poll(1.05)
-    assert group.state_of(0) == S.FAULT
-    assert group.torques()[0] == 0.0
-    emcy = [codec.decode_emcy(r.arbitration_id, r.data) for r in step.replies() if r.arbitration_id == 0x82]
-    assert [(e.code, e.text) for e in emcy] == [(0x8250, "RPDO timeout")]
-    assert step.statusword(2) == 0x0608
-    assert step.write(2, 0x603F, 0, b"\0\0")[0] == 0x80  # read-only error code: SDO abort
-    step.command(2, 0x00)
-    step.command(2, 0x80)
-    assert group.state_of(0) == S.SWITCH_ON_DISABLED
-    resets = [codec.decode_emcy(r.arbitration_id, r.data) for r in step.replies() if r.arbitration_id == 0x82]
-    assert [e.code for e in resets] == [0]
-
-
-def test_tpdos_follow_the_mapping_in_the_od(buses) -> None:
-    host, device = buses
-    group = Cia402DeviceGroup(device, make_joints((6,)))
-    step = Stepper(host, device, group)
-    # remap TPDO1 to statusword + position (disable, write entries, count, enable)
-    assert step.write(6, 0x1800, 1, (0x80000186).to_bytes(4, "little"))[0] == 0x60
-    assert step.write(6, 0x1A00, 1, (0x60410010).to_bytes(4, "little"))[0] == 0x60
-    assert step.write(6, 0x1A00, 2, (0x60640020).to_bytes(4, "little"))[0] == 0x60
-    assert step.write(6, 0x1A00, 0, b"\x02")[0] == 0x60
-    assert step.write(6, 0x1A00, 3, (0x606C0020).to_bytes(4, "little"))[0] == 0x60  # not counted yet
-    abort = step.write(6, 0x1A00, 0, b"\x03")  # 16 + 32 + 32 bits > 64: PDO length exceeded
-    assert abort[0] == 0x80 and int.from_bytes(abort[4:], "little") == 0x06040042
-    for bad in (0x60760020, 0x60410020):  # not PDO-mappable; wrong length for a u16
-        abort = step.write(6, 0x1A00, 1, bad.to_bytes(4, "little"))
-        assert abort[0] == 0x80 and int.from_bytes(abort[4:], "little") == 0x06040041
-    abort = step.write(6, 0x1A00, 1, (0x20000010).to_bytes(4, "little"))
-    assert int.from_bytes(abort[4:], "little") == 0x06020000  # no such object
-    step.write(6, 0x1800, 1, (0x186).to_bytes(4, "little"))
-    group.set_state(np.array([0.25]), np.array([0.0]))
-    step.send(0x000, codec.encode_nmt(NmtCommand.START, 6))
-    step.replies()
-    step.send(0x080)
-    (tpdo1,) = [r for r in step.replies() if r.arbitration_id == 0x186]
-    counts = SCALINGS[0].rad_to_counts(0.25)
-    assert bytes(tpdo1.data) == (0x0640).to_bytes(2, "little") + counts.to_bytes(4, "little", signed=True)
-
-
-# --- host Cia402Bus against three emulated drives ---------------------------------------------
+    yield from virtual_pair()
 
 
 def test_host_starts_enables_and_cycles_three_drives(buses) -> None:
@@ -383,88 +162,6 @@ def test_missing_drive_times_out_naming_node_and_object(buses) -> None:
 
 
 # --- an independent CANopen master: canopen's own BaseNode402 ---------------------------------
-
-
-def test_canopen_master_configures_and_enables_emulated_drive(buses) -> None:
-    host, device = buses
-    joint = make_joints((5,))[0]
-    group = Cia402DeviceGroup(device, [joint])
-    network = canopen.Network(host)
-    network.connect()  # re-uses the given bus, starts canopen's Notifier
-    node = canopen.BaseNode402(5, str(DEFAULT_EDS_PATH))
-    network.add_node(node)
-    try:
-        with DeviceRunner(group, device, plant_formula) as runner:
-            assert node.sdo[0x1000].raw == 0x00020192
-            assert node.sdo[0x6076].raw == joint.rated_torque_mnm
-            node.sdo[0x6060].raw = 10
-            node.nmt.state = "PRE-OPERATIONAL"
-            node.tpdo.read()
-            node.rpdo.read()
-            assert [v.index for v in node.tpdo[1]] == [0x6064, 0x606C]
-            assert [v.index for v in node.rpdo[1]] == [0x6040, 0x6071]
-            node.tpdo[2].clear()  # a master that maps differently gets what it mapped
-            node.tpdo[2].add_variable(0x6041)
-            node.tpdo[2].add_variable(0x6061)
-            node.tpdo[2].trans_type = 1
-            node.tpdo.save()
-            node.rpdo[1].trans_type = 255  # event-driven: acts on reception
-            node.rpdo[1].event_timer = 0  # no RPDO deadline: canopen sends controlwords only on change
-            node.rpdo.save()
-            node.setup_402_state_machine(read_pdos=True)
-            node.nmt.state = "OPERATIONAL"
-            network.sync.start(0.002)
-            node.state = "OPERATION ENABLED"
-            assert node.state == "OPERATION ENABLED"
-            runner.wait_for(lambda g: g.state_of(0) == S.OPERATION_ENABLED)
-            node.tpdo[1].wait_for_reception(1.0)
-            with runner.cond:
-                q_true = runner.last_state[0][0]
-            assert abs(node.tpdo[1]["Position actual value"].raw - joint.scaling.rad_to_counts(q_true)) <= 2000
-            assert node.tpdo[2]["Modes of operation display"].raw == 10
-            node.state = "SWITCH ON DISABLED"
-            runner.wait_for(lambda g: g.state_of(0) == S.SWITCH_ON_DISABLED)
-            network.sync.stop()
-    finally:
-        network.sync.stop()
-        if network.notifier is not None:
-            network.notifier.stop(1.0)
-
-
-def test_heartbeat_consumer_trips_on_the_callers_clock(buses) -> None:
-    host, device = buses
-    group = Cia402DeviceGroup(device, make_joints((7,)))
-    step = Stepper(host, device, group)
-    step.write(7, 0x6060, 0, b"\x0a")
-    step.write(7, 0x1400, 5, b"\0\0")  # RPDO deadline off: only the heartbeat consumer acts
-    step.write(7, 0x1016, 1, ((127 << 16) | 100).to_bytes(4, "little"))  # master 127, 100 ms
-    step.send(0x000, codec.encode_nmt(NmtCommand.START, 7))
-    for controlword in (0x06, 0x07, 0x0F):
-        step.command(7, controlword, 100)
-    step.replies()
-    group.poll(0.5)  # not armed before the first master heartbeat
-    assert group.state_of(0) == S.OPERATION_ENABLED
-    step.now = 1.0
-    step.send(0x77F, codec.encode_heartbeat(NmtState.OPERATIONAL))
-    group.poll(1.099)
-    assert group.state_of(0) == S.OPERATION_ENABLED
-    group.poll(1.1)
-    assert group.state_of(0) == S.FAULT and group.torques()[0] == 0.0
-    emcy = [codec.decode_emcy(r.arbitration_id, r.data) for r in step.replies() if r.arbitration_id == 0x87]
-    assert [e.code for e in emcy] == [0x8130]
-
-
-def test_heartbeat_production_follows_0x1017_on_the_callers_clock(buses) -> None:
-    host, device = buses
-    group = Cia402DeviceGroup(device, make_joints((8,)))
-    step = Stepper(host, device, group)
-    step.replies()
-    step.write(8, 0x1017, 0, (20).to_bytes(2, "little"))
-    beats = []
-    for now in (0.0, 0.01, 0.02, 0.03, 0.04, 0.05):
-        group.poll(now)
-        beats += [(now, bytes(r.data)) for r in step.replies() if r.arbitration_id == 0x708]
-    assert beats == [(0.0, b"\x7f"), (0.02, b"\x7f"), (0.04, b"\x7f")]  # PRE-OPERATIONAL every 20 ms
 
 
 def test_host_heartbeat_keeps_the_drive_consumer_fed(buses) -> None:
