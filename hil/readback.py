@@ -17,15 +17,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.records import Channel, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from hil.errors import RecordingError
-from hil.record import (FRAME_DTYPE, FRAME_FLAG_BRS, FRAME_FLAG_ERROR, FRAME_FLAG_EXTENDED,
-                        FRAME_FLAG_FD, FRAME_FLAG_REMOTE, cycle_dtype)
+from hil.readback_decode import EVENT_DTYPE, RecordDecoder
 
-EVENT_DTYPE = np.dtype([("stamp_ns", "<i8"), ("level", "u1"), ("name", object), ("message", object)])
-_CONTROLLER_FIELDS = ("q_d", "dq_d", "ddq_d", "e", "s", "k", "integral", "tau_ctrl", "tau_cmd")
+__all__ = ["EVENT_DTYPE", "Recording", "read_recording", "read_run"]
 
 
 @dataclass
@@ -63,17 +61,11 @@ class Recording:
         return [(int(seq[i] + 1), int(seq[i + 1] - seq[i] - 1)) for i in jumps]
 
 
-def _stamp_ns(ts: dict) -> int:
-    return int(ts["sec"]) * 1_000_000_000 + int(ts["nsec"])
-
-
-def _nan(values: list) -> list:
-    return [np.nan if v is None else v for v in values]
-
-
 def read_recording(path: str | os.PathLike[str]) -> Recording:
     """Read every complete chunk of an MCAP file written by McapRecorder.
 
+    Messages are decoded as they are read (hil.readback_decode), so memory is about the
+    arrays returned, not the file's records.
     :raises RecordingError: the file is missing, not an MCAP file, or not a hil recording.
     """
     path = os.fspath(path)
@@ -81,10 +73,10 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
         stream = open(path, "rb")
     except OSError as err:
         raise RecordingError(f"{path}: cannot open: {err}") from err
-    schemas: dict[int, Schema] = {}
     channels: dict[int, str] = {}
     metadata: dict[str, dict[str, str]] = {}
-    raw: dict[str, list[Message]] = {}
+    decoder: RecordDecoder | None = None
+    early: list[tuple[str, bytes, int, int]] = []  # messages before the hil.recording metadata
     complete = False
     error = ""
     with stream:
@@ -93,14 +85,21 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
             for record in reader.records:
                 if isinstance(record, Message):
                     topic = channels.get(record.channel_id)
-                    if topic is not None:
-                        raw.setdefault(topic, []).append(record)
+                    if topic is None:
+                        continue
+                    if decoder is None:
+                        early.append((topic, record.data, record.sequence, record.log_time))
+                    else:
+                        _decode(decoder, path, topic, record.data, record.sequence, record.log_time)
                 elif isinstance(record, Channel):
                     channels[record.id] = record.topic
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record
                 elif isinstance(record, Metadata):
                     metadata[record.name] = dict(record.metadata)
+                    if record.name == "hil.recording" and decoder is None:
+                        decoder = _decoder_for(metadata[record.name], path)
+                        for item in early:
+                            _decode(decoder, path, *item)
+                        early.clear()
                 elif isinstance(record, Footer):
                     complete = True
         except (McapError, struct.error, ValueError, EOFError, zlib.error, zstandard.ZstdError, MemoryError,
@@ -111,91 +110,37 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
                 raise RecordingError(f"{path}: not a readable MCAP file: {err}") from err
             error = f"{type(err).__name__}: {err}"
     info = metadata.get("hil.recording")
-    if info is None:
+    if info is None or decoder is None:
         raise RecordingError(f"{path}: no 'hil.recording' metadata: not written by McapRecorder")
+    try:
+        return Recording(
+            path=path, complete=complete, robot=info["robot"], joint_names=json.loads(info["joint_names"]),
+            bus_names=json.loads(info["bus_names"]), cycles=decoder.cycles(), frames=decoder.frames(),
+            events=decoder.events(), drives=decoder.drives, metadata=metadata, message_counts=dict(decoder.counts),
+            partial_cycles=decoder.partial_cycles(), error=error)
+    except (KeyError, ValueError, TypeError) as err:
+        raise RecordingError(f"{path}: corrupt hil recording: {type(err).__name__}: {err}") from err
+
+
+def _decoder_for(info: dict[str, str], path: str) -> RecordDecoder:
+    """The decoder for the joints and buses the hil.recording metadata names."""
     # metadata records sit outside the CRC-checked chunks: a corrupt one is reported, not raised raw
     try:
         joint_names = json.loads(info["joint_names"])
         bus_names = json.loads(info["bus_names"])
-        cycles, partial = _cycles(raw, len(joint_names))
-        return Recording(
-            path=path, complete=complete, robot=info["robot"], joint_names=joint_names,
-            bus_names=bus_names, cycles=cycles, frames=_frames(raw.get("/can/frames", []), bus_names),
-            events=_events(raw.get("/events", [])),
-            drives=[json.loads(m.data) for m in raw.get("/drives", [])],
-            metadata=metadata, message_counts={t: len(v) for t, v in raw.items()},
-            partial_cycles=partial, error=error)
-    except (KeyError, ValueError, TypeError, IndexError, AttributeError) as err:
+        return RecordDecoder(len(joint_names), list(bus_names))
+    except (KeyError, ValueError, TypeError) as err:
         raise RecordingError(f"{path}: corrupt hil recording: {type(err).__name__}: {err}") from err
 
 
-def _by_seq(messages: list[Message]) -> dict[int, dict]:
-    out = {}
-    for m in messages:
-        d = json.loads(m.data)
-        out[int(d["seq"]) if "seq" in d else m.sequence] = d
-    return out
-
-
-def _cycles(raw: dict[str, list[Message]], n: int) -> tuple[np.ndarray, int]:
-    joints = {}
-    for m in raw.get("/joint_states", []):
-        joints[m.sequence] = (m.log_time, json.loads(m.data))
-    ctrl = _by_seq(raw.get("/controller", []))
-    timing = _by_seq(raw.get("/timing", []))
-    # JointStates has no seq field: its MCAP sequence is the low 32 bits of seq; the other two
-    # channels carry the full seq, so match on the low 32 bits.
-    ctrl32 = {s & 0xFFFFFFFF: (s, d) for s, d in ctrl.items()}
-    complete_seqs = sorted(s for s32, (s, _) in ctrl32.items() if s32 in joints and s in timing)
-    all_seqs = set(ctrl) | set(timing) | {ctrl32[s][0] if s in ctrl32 else s for s in joints}
-    out = np.zeros(len(complete_seqs), dtype=cycle_dtype(n))
-    for i, seq in enumerate(complete_seqs):
-        log_time, js = joints[seq & 0xFFFFFFFF]
-        c, t = ctrl[seq], timing[seq]
-        row = out[i]
-        row["seq"] = seq
-        row["stamp_ns"] = log_time
-        row["t"] = c["t"]
-        for key in ("late_ns", "io_ns", "compute_ns", "missing"):
-            row[key] = t[key]
-        row["overrun"] = 1 if t["overrun"] else 0
-        row["flags"] = c["flags"]
-        jl = js["joints"]
-        row["q"] = [j.get("position", np.nan) for j in jl]
-        row["dq"] = [j.get("velocity", np.nan) for j in jl]
-        row["tau_meas"] = [j.get("effort", np.nan) for j in jl]
-        for name in _CONTROLLER_FIELDS:
-            row[name] = _nan(c[name])
-    return out, len(all_seqs) - len(complete_seqs)
-
-
-def _frames(messages: list[Message], bus_names: list[str]) -> np.ndarray:
-    out = np.zeros(len(messages), dtype=FRAME_DTYPE)
-    bus_index = {name: i for i, name in enumerate(bus_names)}
-    for i, m in enumerate(messages):
-        d = json.loads(m.data)
-        row = out[i]
-        row["stamp_ns"] = _stamp_ns(d["timestamp"])
-        row["cycle"] = d["seq"]
-        bus = d["bus"]
-        row["bus"] = bus_index.get(bus, int(bus[3:]) if bus.startswith("bus") and bus[3:].isdigit() else 255)
-        row["tx"] = 1 if d["dir"] == "tx" else 0
-        row["flags"] = ((FRAME_FLAG_EXTENDED if d["extended"] else 0) | (FRAME_FLAG_FD if d["fd"] else 0)
-                        | (FRAME_FLAG_BRS if d["brs"] else 0) | (FRAME_FLAG_ERROR if d["error"] else 0)
-                        | (FRAME_FLAG_REMOTE if d["remote"] else 0))
-        row["dlc"] = d["dlc"]
-        row["can_id"] = d["id"]
-        data = bytes.fromhex(d["data"])
-        row["data"][: len(data)] = np.frombuffer(data, dtype=np.uint8)
-    return out
-
-
-def _events(messages: list[Message]) -> np.ndarray:
-    out = np.zeros(len(messages), dtype=EVENT_DTYPE)
-    for i, m in enumerate(messages):
-        d = json.loads(m.data)
-        out[i] = (_stamp_ns(d["timestamp"]), d["level"], d["name"], d["message"])
-    return out
+def _decode(decoder: RecordDecoder, path: str, topic: str, data: bytes, sequence: int, log_time: int) -> None:
+    """One message into the decoder; a message that does not fit its schema is a RecordingError,
+    not the end of a torn file that the reader's own errors mean."""
+    try:
+        decoder.message(topic, data, sequence, log_time)
+    except (KeyError, ValueError, TypeError, IndexError, AttributeError) as err:
+        raise RecordingError(f"{path}: corrupt hil recording: {topic} message {sequence}: "
+                             f"{type(err).__name__}: {err}") from err
 
 
 def read_run(path: str | os.PathLike[str]) -> Recording:

@@ -1,0 +1,155 @@
+"""read_recording's incremental decoder: real McapRecorder files, rewritten by mcap's own Writer
+with their records reordered, split or damaged, must read back as the loop wrote them."""
+from __future__ import annotations
+
+import json
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from hil.errors import RecordingError
+from hil.readback import read_recording
+from hil.readback_decode import RowBlocks
+from hil.record import FRAME_DTYPE
+from hil.recording import McapRecorder
+
+from _hil_records import make_cycles, make_frames
+
+JOINTS = ["shoulder", "elbow", "wrist"]
+BUSES = ["can0", "can1"]
+N = 300
+PER = 1 + 2 * len(JOINTS)
+
+
+@pytest.fixture(scope="module")
+def original(tmp_path_factory) -> tuple[Path, np.ndarray, np.ndarray]:
+    path = tmp_path_factory.mktemp("readback") / "run.mcap"
+    cycles = make_cycles(N, len(JOINTS))
+    frames = make_frames(cycles, len(JOINTS))
+    with McapRecorder(path, robot="arm", joint_names=JOINTS, bus_names=BUSES,
+                      metadata={"config": {"rate_hz": 1000, "controller": "ismc"}}) as rec:
+        for s in range(0, N, 10):
+            rec.write_cycles(cycles[s:s + 10], frames[s * PER:(s + 10) * PER])
+        rec.write_event("info", "hil.test", "done", int(cycles["stamp_ns"][-1]))
+    return path, cycles, frames
+
+
+def _rewrite(src: Path, dst: Path, *, order=None, edit=None, metadata_last: bool = False) -> None:
+    """Copy src's schemas, channels, messages and metadata into a new MCAP file with mcap's
+    Writer: ``order`` permutes the messages, ``edit(topic, index, data)`` may replace a payload."""
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = list(reader.iter_messages(log_time_order=False))
+        metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+    if order is not None:
+        messages = order(messages)
+    with open(dst, "wb") as out:
+        writer = Writer(out)
+        writer.start(profile="", library="test")
+        if not metadata_last:
+            for name, values in metadata:
+                writer.add_metadata(name, values)
+        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id])
+                       for cid, c in summary.channels.items()}
+        for index, (_, channel, message) in enumerate(messages):
+            data = message.data if edit is None else edit(channel.topic, index, message.data)
+            writer.add_message(channel_ids[channel.id], message.log_time, data, message.publish_time,
+                               message.sequence)
+        if metadata_last:
+            for name, values in metadata:
+                writer.add_metadata(name, values)
+        writer.finish()
+
+
+def test_reordered_messages_still_join_into_the_same_cycles(original, tmp_path: Path) -> None:
+    path, cycles, frames = original
+    shuffled = tmp_path / "shuffled.mcap"
+
+    def shuffle(messages):
+        messages = list(messages)
+        random.Random(5).shuffle(messages)  # a cycle's three messages far apart, in any order
+        return messages
+
+    _rewrite(path, shuffled, order=shuffle)
+    rec = read_recording(shuffled)
+    assert rec.complete and rec.partial_cycles == 0
+    assert rec.cycles.tobytes() == cycles.tobytes()  # sorted by seq again, every value exact
+    back = rec.frames[np.lexsort((rec.frames["stamp_ns"], rec.frames["cycle"]))]
+    want = frames[np.lexsort((frames["stamp_ns"], frames["cycle"]))]
+    assert back.tobytes() == want.tobytes()
+
+
+def test_messages_before_the_metadata_are_kept(original, tmp_path: Path) -> None:
+    path, cycles, frames = original
+    late = tmp_path / "late.mcap"
+    _rewrite(path, late, metadata_last=True)
+    rec = read_recording(late)
+    assert rec.cycles.tobytes() == cycles.tobytes()
+    assert rec.frames.tobytes() == frames.tobytes()
+    assert [str(e["message"]) for e in rec.events] == ["done"]
+
+
+def test_a_cycle_missing_one_message_is_counted_partial(original, tmp_path: Path) -> None:
+    path, cycles, _ = original
+    holed = tmp_path / "holed.mcap"
+
+    def drop_timing_of_cycle_7(messages):
+        return [m for m in messages
+                if not (m[1].topic == "/timing" and json.loads(m[2].data)["seq"] == 7)]
+
+    _rewrite(path, holed, order=drop_timing_of_cycle_7)
+    rec = read_recording(holed)
+    assert rec.partial_cycles == 1
+    assert 7 not in rec.cycles["seq"] and len(rec.cycles) == N - 1
+    assert rec.gaps() == [(7, 1)]
+
+
+def test_a_message_that_breaks_its_schema_is_named(original, tmp_path: Path) -> None:
+    path, _, _ = original
+    bad = tmp_path / "bad.mcap"
+    hits: list[int] = []
+
+    def break_one_controller_message(topic: str, index: int, data: bytes) -> bytes:
+        if topic == "/controller" and not hits:
+            hits.append(index)
+            d = json.loads(data)
+            del d["tau_cmd"]
+            return json.dumps(d).encode()
+        return data
+
+    _rewrite(path, bad, edit=break_one_controller_message)
+    with pytest.raises(RecordingError, match=r"corrupt hil recording: .*cycle 0: .*KeyError: 'tau_cmd'"):
+        read_recording(bad)
+
+
+def test_a_message_that_is_not_json_is_named_not_taken_for_a_torn_file(original, tmp_path: Path) -> None:
+    path, _, _ = original
+    bad = tmp_path / "garbage.mcap"
+    hits: list[int] = []
+
+    def garble_one_frame(topic: str, index: int, data: bytes) -> bytes:
+        if topic == "/can/frames" and len(hits) < 1:
+            hits.append(index)
+            return b"{not json"
+        return data
+
+    _rewrite(path, bad, edit=garble_one_frame)
+    with pytest.raises(RecordingError, match=r"garbage\.mcap: corrupt hil recording: /can/frames message \d+: "
+                                             r"JSONDecodeError"):
+        read_recording(bad)
+
+
+def test_row_blocks_keep_order_across_block_boundaries() -> None:
+    blocks = RowBlocks(FRAME_DTYPE, block_rows=4)
+    for i in range(11):
+        block, row = blocks.slot()
+        block[row]["can_id"] = 100 + i
+    assert len(blocks) == 11
+    assert blocks.array()["can_id"].tolist() == list(range(100, 111))
+    assert len(RowBlocks(FRAME_DTYPE).array()) == 0
