@@ -5,23 +5,22 @@ chunk is decoded; the first incomplete or corrupt record ends the read, and the 
 ``complete=False``. Cycle records are rebuilt in the loop's own layout (hil.record.cycle_dtype)
 from /joint_states + /controller + /timing, so replay and reports use the same arrays the loop
 filled. JSON floats round-trip exactly (repr), so replayed inputs are bit-identical.
+
+Memory is about the arrays returned (messages are decoded as they are read,
+hil.readback_decode); to go through a long run in bounded memory, window by window, use
+hil.readback_stream.RunStream, as hil.replay does.
 """
 from __future__ import annotations
 
 import json
 import os
-import struct
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
-import zstandard
-from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Message, Metadata
-from mcap.stream_reader import StreamReader
 
 from hil.errors import RecordingError
-from hil.readback_decode import EVENT_DTYPE, RecordDecoder
+from hil.readback_decode import EVENT_DTYPE
+from hil.readback_stream import PartReader
 
 __all__ = ["EVENT_DTYPE", "Recording", "read_recording", "read_run"]
 
@@ -68,79 +67,18 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
     arrays returned, not the file's records.
     :raises RecordingError: the file is missing, not an MCAP file, or not a hil recording.
     """
-    path = os.fspath(path)
-    try:
-        stream = open(path, "rb")
-    except OSError as err:
-        raise RecordingError(f"{path}: cannot open: {err}") from err
-    channels: dict[int, str] = {}
-    metadata: dict[str, dict[str, str]] = {}
-    decoder: RecordDecoder | None = None
-    early: list[tuple[str, bytes, int, int]] = []  # messages before the hil.recording metadata
-    complete = False
-    error = ""
-    with stream:
-        reader = StreamReader(stream, validate_crcs=True)
-        try:
-            for record in reader.records:
-                if isinstance(record, Message):
-                    topic = channels.get(record.channel_id)
-                    if topic is None:
-                        continue
-                    if decoder is None:
-                        early.append((topic, record.data, record.sequence, record.log_time))
-                    else:
-                        _decode(decoder, path, topic, record.data, record.sequence, record.log_time)
-                elif isinstance(record, Channel):
-                    channels[record.id] = record.topic
-                elif isinstance(record, Metadata):
-                    metadata[record.name] = dict(record.metadata)
-                    if record.name == "hil.recording" and decoder is None:
-                        decoder = _decoder_for(metadata[record.name], path)
-                        for item in early:
-                            _decode(decoder, path, *item)
-                        early.clear()
-                elif isinstance(record, Footer):
-                    complete = True
-        except (McapError, struct.error, ValueError, EOFError, zlib.error, zstandard.ZstdError, MemoryError,
-                OverflowError) as err:
-            # ValueError covers CRC mismatches; ZstdError a chunk whose compressed bytes are corrupt;
-            # OverflowError a corrupt record length
-            if not channels and not metadata:
-                raise RecordingError(f"{path}: not a readable MCAP file: {err}") from err
-            error = f"{type(err).__name__}: {err}"
-    info = metadata.get("hil.recording")
-    if info is None or decoder is None:
-        raise RecordingError(f"{path}: no 'hil.recording' metadata: not written by McapRecorder")
+    part = PartReader(path)
+    while part.pump(1 << 62):
+        pass
+    decoder, info = part.decoder, part.info
     try:
         return Recording(
-            path=path, complete=complete, robot=info["robot"], joint_names=json.loads(info["joint_names"]),
+            path=part.path, complete=part.complete, robot=info["robot"], joint_names=json.loads(info["joint_names"]),
             bus_names=json.loads(info["bus_names"]), cycles=decoder.cycles(), frames=decoder.frames(),
-            events=decoder.events(), drives=decoder.drives, metadata=metadata, message_counts=dict(decoder.counts),
-            partial_cycles=decoder.partial_cycles(), error=error)
+            events=decoder.events(), drives=decoder.drives, metadata=part.metadata,
+            message_counts=dict(decoder.counts), partial_cycles=decoder.partial_cycles(), error=part.error)
     except (KeyError, ValueError, TypeError) as err:
-        raise RecordingError(f"{path}: corrupt hil recording: {type(err).__name__}: {err}") from err
-
-
-def _decoder_for(info: dict[str, str], path: str) -> RecordDecoder:
-    """The decoder for the joints and buses the hil.recording metadata names."""
-    # metadata records sit outside the CRC-checked chunks: a corrupt one is reported, not raised raw
-    try:
-        joint_names = json.loads(info["joint_names"])
-        bus_names = json.loads(info["bus_names"])
-        return RecordDecoder(len(joint_names), list(bus_names))
-    except (KeyError, ValueError, TypeError) as err:
-        raise RecordingError(f"{path}: corrupt hil recording: {type(err).__name__}: {err}") from err
-
-
-def _decode(decoder: RecordDecoder, path: str, topic: str, data: bytes, sequence: int, log_time: int) -> None:
-    """One message into the decoder; a message that does not fit its schema is a RecordingError,
-    not the end of a torn file that the reader's own errors mean."""
-    try:
-        decoder.message(topic, data, sequence, log_time)
-    except (KeyError, ValueError, TypeError, IndexError, AttributeError) as err:
-        raise RecordingError(f"{path}: corrupt hil recording: {topic} message {sequence}: "
-                             f"{type(err).__name__}: {err}") from err
+        raise RecordingError(f"{part.path}: corrupt hil recording: {type(err).__name__}: {err}") from err
 
 
 def read_run(path: str | os.PathLike[str]) -> Recording:

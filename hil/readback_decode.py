@@ -79,7 +79,8 @@ class RecordDecoder:
     """
 
     def __init__(self, n_joints: int, bus_names: list[str]) -> None:
-        self._cycles = RowBlocks(cycle_dtype(n_joints))
+        self.cycle_dtype = cycle_dtype(n_joints)
+        self._cycles = RowBlocks(self.cycle_dtype)
         self._frames = RowBlocks(FRAME_DTYPE)
         self._events: list[tuple[int, int, str, str]] = []
         self.drives: list[dict] = []
@@ -193,3 +194,10 @@ class RecordDecoder:
 
     def _on_drive(self, data: bytes, sequence: int, log_time: int) -> None:
         self.drives.append(json.loads(data))
+
+    def drain(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The complete cycles (in completion order), frames and events decoded since the last
+        drain, handed over and forgotten (cycles in flight stay); for reading in windows."""
+        cycles, frames, events = self._cycles.array(), self._frames.array(), self.events()
+        self._cycles, self._frames, self._events = RowBlocks(self.cycle_dtype), RowBlocks(FRAME_DTYPE), []
+        return cycles, frames, events

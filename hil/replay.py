@@ -37,6 +37,7 @@ import numpy as np
 
 from controller.base import Measurement, Reference
 from hil.errors import HilError
+from hil.readback_stream import DEFAULT_MARGIN_CYCLES, RunStream
 from hil.replay_wire import IGNORED_FLAGS, Cia402Side, MitSide, gather
 
 
@@ -108,41 +109,49 @@ def _build_controller(cfg: Any, name: str, params: dict[str, Any], rate_hz: floa
     return make_controller(name, model, 1.0 / rate_hz, overrides)
 
 
-def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: tuple[str, ...] = ()) -> ReplayResult:
+def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: tuple[str, ...] = (),
+           margin_cycles: int = DEFAULT_MARGIN_CYCLES) -> ReplayResult:
     """Replay a recording written by the HIL loop; see the module doc for what is compared.
 
     faults: the controller-side --fault specs the run had (nan, joint_limit, saturate), applied
     as hil run applies them; a recording that lists them in its metadata ("faults") uses those.
+    The run is read in windows (hil.readback_stream.RunStream, ``margin_cycles``), so memory
+    does not grow with its length.
 
     :raises ReplayError: missing metadata, config gone, joints that do not match.
     :raises RecordingError: the file is not a readable hil recording.
     """
+    path = os.fspath(path)
+    stream = RunStream(path, margin_cycles=margin_cycles)  # every part of the run, from this one on
+    try:
+        return _replay_stream(stream, path, config, faults)
+    finally:
+        stream.close()
+
+
+def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tuple[str, ...]) -> ReplayResult:
     from controller.registry import params_dict
     from hil.buses import command_lag, group_joints
+    from hil.faults import NanAfter, controller_faults, plan_faults
     from hil.pacing import make_pacer
-    from hil.readback import read_run
     from hil.recording_parts import PART_METADATA
     from hil.service import make_stale_hold, make_supervisor
     from hil.supervisor import FLAG_STOPPING, StopReason, controller_step
 
-    path = os.fspath(path)
-    rec = read_run(path)  # every part of the run, from this one on
-    part = rec.metadata.get(PART_METADATA)
+    part = stream.metadata.get(PART_METADATA)
     if part is not None:  # the controller's state at a later part's start was never recorded
         raise ReplayError(f"{path}: is part {part.get('index')} of a run; replay it from its first part, "
                           f"{part.get('first_part')} (the parts are read in order from there)")
-    meta = rec.metadata.get("hil.run")
+    meta = stream.metadata.get("hil.run")
     if meta is None or "controller" not in meta or "rate_hz" not in meta:
         raise ReplayError(f"{path}: no 'hil.run' metadata (controller, rate_hz, params): not a loop recording")
     cfg = _load_config(meta, config, path)
-    if list(cfg.joint_names) != list(rec.joint_names):
-        raise ReplayError(f"{path}: recorded joints {rec.joint_names} differ from {cfg.path}'s {list(cfg.joint_names)}")
+    if list(cfg.joint_names) != list(stream.joint_names):
+        raise ReplayError(f"{path}: recorded joints {stream.joint_names} differ from {cfg.path}'s {list(cfg.joint_names)}")
     name, rate = meta["controller"], float(meta["rate_hz"])
     params = json.loads(meta.get("params", "{}"))
     result = ReplayResult(identical=True, cycles_compared=0, first_divergence=None, recording=path,
-                          config=str(cfg.path), controller=name, complete_recording=rec.complete)
-    from hil.faults import NanAfter, controller_faults, plan_faults
-
+                          config=str(cfg.path), controller=name)
     recorded_faults = tuple(json.loads(meta["faults"])) if "faults" in meta else ()
     specs = recorded_faults or tuple(faults)
     injected = controller_faults(plan_faults(specs, cfg.joint_names).controller, cfg.joint_names)
@@ -159,11 +168,12 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
                                              {k: rebuilt.get(k) for k in bad})
         result.notes.append(f"controller parameters differ from the recorded ones: {', '.join(bad)}")
     supervisor = make_supervisor(cfg, injected)
-    swaps = _gain_changes(rec.events)  # cycle stamp -> the parameters a remote gain change put in force
+    swaps: dict[int, list[dict[str, Any]]] = {}  # cycle stamp -> the parameters a remote gain change put in force
     clock = meta.get("clock", "lockstep")
     # overlapped MIT: the command frames of a cycle carry the previous cycle's torque
     schedule = meta.get("io_schedule", "sequential")
-    dt = make_pacer(clock, 1.0 / rate).period_ns / 1e9  # the loop's dt, exactly
+    period_ns = make_pacer(clock, 1.0 / rate).period_ns
+    dt = period_ns / 1e9  # the loop's dt, exactly
 
     n = len(cfg.joints)
     groups = group_joints(cfg)
@@ -173,110 +183,120 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
              for g in groups]
     by_bus = {bus: (ix, side) for bus, ix, side in sides}
 
-    frames = rec.frames
-    order = np.argsort(frames["cycle"], kind="stable")
-    frames = frames[order]
-    # contiguous and int64: searchsorted on the strided, uint64 field would copy and cast it per cycle (O(n²))
-    frame_cycles = frames["cycle"].astype(np.int64)
-    cycles = rec.cycles
-    if not rec.complete and len(frames):
-        # a torn last chunk may hold part of the last cycles' frames: compare only cycles a
-        # later frame proves complete
-        cycles = cycles[cycles["seq"] < frame_cycles[-1]]
-        result.notes.append(f"recording is truncated ({rec.error or 'no footer'}): "
-                            f"replaying the {len(cycles)} cycles whose frames are all in the file")
-    if len(cycles) and cycles["seq"][0] != 0:
-        raise ReplayError(f"{path}: the first recorded cycle is {int(cycles['seq'][0])}, not 0: "
-                          "the controller state before it is unknown")
-    gaps = np.flatnonzero(np.diff(cycles["seq"].astype(np.int64)) != 1)
-    if len(gaps):
-        cycles = cycles[: gaps[0] + 1]
-        result.notes.append(f"cycle {int(cycles['seq'][-1]) + 1} is missing from the recording: replay stops there")
-
-    if not len(cycles):
-        raise ReplayError(f"{path}: no complete cycle in the recording: nothing to replay")
     state = controller.initial_state()
     q, dq = np.zeros(n), np.zeros(n)
     tau_cmd = np.zeros(n)
     parts = {bus: (np.zeros(len(ix)), np.zeros(len(ix))) for bus, (ix, _) in by_bus.items()}
     names = list(cfg.joint_names)
-    # The loop tags frames with the record's seq; its schedule slot k (deadline base + k·period)
-    # runs ahead of seq when deadlines lost to a stall are skipped, and t = k·period exactly,
-    # so k is recovered from t for the clock base and the controller's dt.
-    period_ns = make_pacer(clock, 1.0 / rate).period_ns
-    slots = [int(round(float(t) * 1e9 / period_ns)) for t in cycles["t"]]
-    # start-up traffic (NMT, SDO, the enable sequence's RPDO1s) carries cycle tag 0 too; the loop
-    # stamps tx frames with time.time_ns() and starts its pacer after start-up, so a tx frame
-    # stamped before slot 0's clock base is start-up (realtime: base = stamp(0) - one period)
-    base = int(cycles["stamp_ns"][0]) - slots[0] * period_ns if len(cycles) else 0
-    startup_before = base - (period_ns // 2 if clock == "realtime" else 0)
-    lo = 0
-    prev_slot = -1  # slot of the controller's last step
     hold = make_stale_hold(cfg, controller)  # the command while feedback is missing, as the loop's
-    for row, slot in zip(cycles, slots):
-        k = int(row["seq"])
-        hi = int(np.searchsorted(frame_cycles, k, side="right"))
-        commands: dict[int, bytes] = {}  # joint index -> first cyclic command frame of the cycle
-        fed = False
-        for fr in frames[lo:hi]:
-            entry = by_bus.get(int(fr["bus"]))
-            flags = int(fr["flags"])
-            if entry is None or flags & IGNORED_FLAGS:
-                continue
-            ix, side = entry
-            data = bytes(fr["data"][: int(fr["dlc"])])
-            can_id = int(fr["can_id"])
-            if not fr["tx"]:
-                side.on_rx(can_id, data)  # after this cycle's commands there are none (next cycle's)
-                continue
-            j = side.command_joint(can_id)
-            if j is None or not side.is_command(data) or int(fr["stamp_ns"]) < startup_before:
-                continue
-            if not fed:  # the loop reads feedback before it sends: freeze it at the first command
+    prev_slot = -1  # slot of the controller's last step
+    prev_seq: int | None = None
+    startup_before = 0
+    last_frame_cycle = -1
+    stopped = False  # at a missing cycle: the rest of the run is read for its completeness only
+    for window in stream.windows():
+        for stamp, changes in _gain_changes(window.events).items():
+            swaps.setdefault(stamp, []).extend(changes)
+        if stopped:
+            continue
+        frames = window.frames
+        # contiguous and int64: searchsorted on the strided, uint64 field would copy and cast it per cycle (O(n²))
+        frame_cycles = frames["cycle"].astype(np.int64)
+        cycles = window.cycles
+        if len(frame_cycles):
+            last_frame_cycle = int(frame_cycles[-1])
+        if window.last and not stream.complete and last_frame_cycle >= 0:
+            # a torn last chunk may hold part of the last cycles' frames: compare only cycles a
+            # later frame proves complete
+            cycles = cycles[cycles["seq"] < last_frame_cycle]
+            result.notes.append(f"recording is truncated ({stream.error or 'no footer'}): replaying the "
+                                f"{result.cycles_compared + len(cycles)} cycles whose frames are all in the file")
+        lo = 0
+        for row in cycles:
+            k = int(row["seq"])
+            # The loop tags frames with the record's seq; its schedule slot (deadline base + slot·period)
+            # runs ahead of seq when deadlines lost to a stall are skipped, and t = slot·period exactly,
+            # so the slot is recovered from t for the clock base and the controller's dt.
+            slot = int(round(float(row["t"]) * 1e9 / period_ns))
+            if prev_seq is None:
+                if k != 0:
+                    raise ReplayError(f"{path}: the first recorded cycle is {k}, not 0: "
+                                      "the controller state before it is unknown")
+                # start-up traffic (NMT, SDO, the enable sequence's RPDO1s) carries cycle tag 0 too; the
+                # loop stamps tx frames with time.time_ns() and starts its pacer after start-up, so a tx
+                # frame stamped before slot 0's clock base is start-up (realtime: base = stamp(0) - one period)
+                base = int(row["stamp_ns"]) - slot * period_ns
+                startup_before = base - (period_ns // 2 if clock == "realtime" else 0)
+            elif k != prev_seq + 1:
+                result.notes.append(f"cycle {prev_seq + 1} is missing from the recording: replay stops there")
+                stopped = True
+                break
+            prev_seq = k
+            hi = int(np.searchsorted(frame_cycles, k, side="right"))
+            commands: dict[int, bytes] = {}  # joint index -> first cyclic command frame of the cycle
+            fed = False
+            for fr in frames[lo:hi]:
+                entry = by_bus.get(int(fr["bus"]))
+                flags = int(fr["flags"])
+                if entry is None or flags & IGNORED_FLAGS:
+                    continue
+                ix, side = entry
+                data = bytes(fr["data"][: int(fr["dlc"])])
+                can_id = int(fr["can_id"])
+                if not fr["tx"]:
+                    side.on_rx(can_id, data)  # after this cycle's commands there are none (next cycle's)
+                    continue
+                j = side.command_joint(can_id)
+                if j is None or not side.is_command(data) or int(fr["stamp_ns"]) < startup_before:
+                    continue
+                if not fed:  # the loop reads feedback before it sends: freeze it at the first command
+                    gather(sides, parts, q, dq)
+                    fed = True
+                commands.setdefault(int(ix[j]), data)
+            if not fed:
                 gather(sides, parts, q, dq)
-                fed = True
-            commands.setdefault(int(ix[j]), data)
-        if not fed:
-            gather(sides, parts, q, dq)
-        lo = hi
+            lo = hi
 
-        diverged = _compare(result, k, names, "q", row["q"], q) | _compare(result, k, names, "dq", row["dq"], dq)
-        ref = Reference(q=np.array(row["q_d"]), dq=np.array(row["dq_d"]), ddq=np.array(row["ddq_d"]))
-        reason = supervisor.check_feedback(q, dq, int(row["missing"]))
-        step_dt = controller_step(int(row["missing"]), slot, prev_slot, dt)  # as the loop decides
-        if step_dt is None:
-            tau_ctrl = hold.torque(q)
-        else:
-            tau_ctrl, state = controller.step(state, Measurement(q.copy(), dq.copy()), ref, step_dt)
-            hold.stepped(tau_ctrl)
-            prev_slot = slot
-        supervisor.limit_torque(tau_ctrl, tau_cmd)
-        stopping = reason is not StopReason.NONE or supervisor.reason is not StopReason.NONE
-        if int(row["flags"]) & FLAG_STOPPING and not stopping:
-            stopping = True  # drive fault / bus-off: decided from drive status (module doc)
-        if stopping:
-            tau_cmd[:] = 0.0
-        diverged |= _compare(result, k, names, "tau_ctrl", row["tau_ctrl"], np.asarray(tau_ctrl, dtype=float))
-        diverged |= _compare(result, k, names, "tau_cmd", row["tau_cmd"], tau_cmd)
-        for bus, ix, side in sides:
-            on_wire = sent if bus in lagged else row["tau_cmd"]
-            for local, i in enumerate(ix):
-                expected = side.encode(local, float(on_wire[i]))
-                got = commands.get(int(i))
-                if got != expected:
-                    diverged = True
-                    if result.first_divergence is None:
-                        result.first_divergence = Divergence(k, names[i], "command_frame",
-                                                             None if got is None else got.hex(), expected.hex())
-        if sent is not None:
-            sent = np.array(row["tau_cmd"], dtype=float)
-        for new_params in swaps.get(int(row["stamp_ns"]), ()):  # applied between cycles, as the loop does
-            controller = _build_controller(cfg, name, new_params, rate)
-            result.notes.append(f"cycle {k}: remote gain change applied ({len(new_params)} parameters)")
-        result.cycles_compared += 1
-        if diverged:
-            result.divergent_cycles += 1
-            result.identical = False
+            diverged = _compare(result, k, names, "q", row["q"], q) | _compare(result, k, names, "dq", row["dq"], dq)
+            ref = Reference(q=np.array(row["q_d"]), dq=np.array(row["dq_d"]), ddq=np.array(row["ddq_d"]))
+            reason = supervisor.check_feedback(q, dq, int(row["missing"]))
+            step_dt = controller_step(int(row["missing"]), slot, prev_slot, dt)  # as the loop decides
+            if step_dt is None:
+                tau_ctrl = hold.torque(q)
+            else:
+                tau_ctrl, state = controller.step(state, Measurement(q.copy(), dq.copy()), ref, step_dt)
+                hold.stepped(tau_ctrl)
+                prev_slot = slot
+            supervisor.limit_torque(tau_ctrl, tau_cmd)
+            stopping = reason is not StopReason.NONE or supervisor.reason is not StopReason.NONE
+            if int(row["flags"]) & FLAG_STOPPING and not stopping:
+                stopping = True  # drive fault / bus-off: decided from drive status (module doc)
+            if stopping:
+                tau_cmd[:] = 0.0
+            diverged |= _compare(result, k, names, "tau_ctrl", row["tau_ctrl"], np.asarray(tau_ctrl, dtype=float))
+            diverged |= _compare(result, k, names, "tau_cmd", row["tau_cmd"], tau_cmd)
+            for bus, ix, side in sides:
+                on_wire = sent if bus in lagged else row["tau_cmd"]
+                for local, i in enumerate(ix):
+                    expected = side.encode(local, float(on_wire[i]))
+                    got = commands.get(int(i))
+                    if got != expected:
+                        diverged = True
+                        if result.first_divergence is None:
+                            result.first_divergence = Divergence(k, names[i], "command_frame",
+                                                                 None if got is None else got.hex(), expected.hex())
+            if sent is not None:
+                sent = np.array(row["tau_cmd"], dtype=float)
+            for new_params in swaps.get(int(row["stamp_ns"]), ()):  # applied between cycles, as the loop does
+                controller = _build_controller(cfg, name, new_params, rate)
+                result.notes.append(f"cycle {k}: remote gain change applied ({len(new_params)} parameters)")
+            result.cycles_compared += 1
+            if diverged:
+                result.divergent_cycles += 1
+                result.identical = False
+    result.complete_recording = stream.complete
+    if not result.cycles_compared:
+        raise ReplayError(f"{path}: no complete cycle in the recording: nothing to replay")
     return result
 
 

@@ -1,5 +1,6 @@
-"""read_recording's incremental decoder: real McapRecorder files, rewritten by mcap's own Writer
-with their records reordered, split or damaged, must read back as the loop wrote them."""
+"""read_recording's incremental decoder and the windowed RunStream: real McapRecorder files,
+rewritten by mcap's own Writer with their records reordered, split or damaged, must read back
+as the loop wrote them, whole or window by window."""
 from __future__ import annotations
 
 import json
@@ -14,8 +15,10 @@ from mcap.writer import Writer
 from hil.errors import RecordingError
 from hil.readback import read_recording
 from hil.readback_decode import RowBlocks
+from hil.readback_stream import RunStream
 from hil.record import FRAME_DTYPE
 from hil.recording import McapRecorder
+from hil.recording_parts import PartedRecorder
 
 from _hil_records import make_cycles, make_frames
 
@@ -153,3 +156,48 @@ def test_row_blocks_keep_order_across_block_boundaries() -> None:
     assert len(blocks) == 11
     assert blocks.array()["can_id"].tolist() == list(range(100, 111))
     assert len(RowBlocks(FRAME_DTYPE).array()) == 0
+
+
+def _gather(stream) -> tuple[list, np.ndarray, np.ndarray, list[str]]:
+    windows = list(stream.windows())
+    cycles = np.concatenate([w.cycles for w in windows])
+    frames = np.concatenate([w.frames for w in windows])
+    events = [str(e["message"]) for w in windows for e in w.events]
+    for w in windows:  # each window's frames are its own cycles' (start-up frames carry cycle 0)
+        if len(w.cycles):
+            assert set(w.frames["cycle"].tolist()) <= set(w.cycles["seq"].tolist())
+    return windows, cycles, frames, events
+
+
+def test_a_run_stream_hands_out_every_cycle_once_with_its_frames(original) -> None:
+    path, cycles, frames = original
+    stream = RunStream(path, margin_cycles=20, pump_messages=60)
+    assert stream.joint_names == JOINTS and stream.metadata["config"]["rate_hz"] == "1000"  # known before any window
+    windows, got_cycles, got_frames, events = _gather(stream)
+    assert len(windows) > 5 and [w.last for w in windows] == [False] * (len(windows) - 1) + [True]
+    assert got_cycles.tobytes() == cycles.tobytes()
+    by_cycle = frames[np.argsort(frames["cycle"], kind="stable")]  # what replay sorted the whole run into
+    assert got_frames.tobytes() == by_cycle.tobytes()
+    assert events == ["done"]
+    assert stream.complete and stream.error == "" and "hil.recording.end" in stream.metadata
+
+
+def test_a_run_stream_follows_the_parts_and_reports_a_torn_last_one(tmp_path: Path) -> None:
+    cycles = make_cycles(2500, len(JOINTS))
+    frames = make_frames(cycles, len(JOINTS))
+    rec = PartedRecorder(tmp_path / "run.mcap", robot="arm", joint_names=JOINTS, bus_names=BUSES,
+                         metadata={"rate_hz": "1000"}, part_s=1.0)
+    for i in range(0, len(cycles), 37):
+        rec.write_cycles(cycles[i:i + 37], frames[i * PER:(i + 37) * PER])
+    rec.finish()
+    assert len(rec.parts) == 3
+    windows, got_cycles, got_frames, _ = _gather(RunStream(tmp_path / "run.mcap", margin_cycles=100, pump_messages=500))
+    assert got_cycles.tobytes() == cycles.tobytes()
+    assert got_frames.tobytes() == frames[np.argsort(frames["cycle"], kind="stable")].tobytes()
+
+    last = Path(rec.parts[-1])
+    last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])  # as kill -9 leaves it
+    stream = RunStream(tmp_path / "run.mcap", margin_cycles=100, pump_messages=500)
+    _, torn, _, _ = _gather(stream)
+    assert not stream.complete and last.name in stream.error
+    assert 2000 < len(torn) < 2500 and np.array_equal(torn["seq"], np.arange(len(torn)))

@@ -115,6 +115,20 @@ def test_one_tampered_torque_is_reported_at_its_cycle_and_joint(cia402_run: Path
     assert doc["divergent_cycles"] == 1  # the record, not the controller, was changed: nothing carries over
 
 
+def test_replay_in_small_windows_gives_the_verdict_of_one_window(cia402_run: Path, tmp_path: Path) -> None:
+    """The run is read in windows (hil.readback_stream): a margin of 5 cycles, many windows,
+    must give exactly the result of reading the whole second in one, clean or tampered."""
+    from hil.readback_stream import RunStream
+
+    assert len(list(RunStream(cia402_run, margin_cycles=5).windows())) > 20
+    assert replay(cia402_run, margin_cycles=5).as_dict() == replay(cia402_run).as_dict()
+    copy = tmp_path / "tampered.mcap"
+    rewrite(cia402_run, copy, nudge_torque("tau_cmd", 777, 2))
+    small, whole = replay(copy, margin_cycles=5), replay(copy)
+    assert small.as_dict() == whole.as_dict()
+    assert (small.first_divergence.cycle, small.first_divergence.field) == (777, "tau_cmd")
+
+
 def test_a_tampered_state_frame_is_caught_by_decoding_the_wire(cia402_run: Path, tmp_path: Path) -> None:
     """Replay decodes TPDO1 (node 3 -> joint3) itself: one count more on the wire is a q mismatch."""
     cycle = 200
