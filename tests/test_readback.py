@@ -201,3 +201,12 @@ def test_a_run_stream_follows_the_parts_and_reports_a_torn_last_one(tmp_path: Pa
     _, torn, _, _ = _gather(stream)
     assert not stream.complete and last.name in stream.error
     assert 2000 < len(torn) < 2500 and np.array_equal(torn["seq"], np.arange(len(torn)))
+
+
+def test_the_release_margin_covers_the_sink_rings() -> None:
+    """A cycle's frames and events reach the file at most a drain (a ring's worth of cycles)
+    after the cycle: replay's margin must stay above that if the rings grow."""
+    from hil.readback_stream import DEFAULT_MARGIN_CYCLES
+    from hil.sink import DEFAULT_CYCLE_CAPACITY
+
+    assert DEFAULT_MARGIN_CYCLES >= 2 * DEFAULT_CYCLE_CAPACITY
