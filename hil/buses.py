@@ -91,18 +91,21 @@ def mit_flavour(group: BusGroup) -> Any:
     return flavours.pop()
 
 
-def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any, *, io_schedule: str = "sequential") -> Any:
+def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any, *, io_schedule: str = "sequential",
+                    lockstep_period_s: float | None = None) -> Any:
     """The host side (drivers.base.CyclicBus) of one bus group.
 
     CiA 402 under the sequential schedule runs pipelined (SYNC right after the commands, its
     TPDOs read at the next cycle's start); under the overlapped one the SYNC opens the cycle
-    and the TPDOs read are the previous SYNC's (drivers.cia402.drive.SYNC_MODES).
+    and the TPDOs read are the previous SYNC's (drivers.cia402.drive.SYNC_MODES). Its heartbeats
+    count lockstep_period_s per cycle when the plant runs in lockstep (drivers/cia402/heartbeat.py).
     """
     if group.protocol == "cia402":
         from drivers.cia402.drive import Cia402Bus
 
         return Cia402Bus(bus, cia402_joints(group), name=group.bus.name, frame_sink=frame_sink,
-                         sync="ahead" if io_schedule == "overlapped" else "after_commands")
+                         sync="ahead" if io_schedule == "overlapped" else "after_commands",
+                         heartbeat_timeout_ms=group.bus.heartbeat_timeout_ms, lockstep_period_s=lockstep_period_s)
     from drivers.mit.drive import MitBus
 
     return MitBus(bus, mit_motors(group), name=group.bus.name, frame_sink=frame_sink, fd=group.bus.fd,

@@ -32,6 +32,9 @@ class BusConfig:
     fd: bool = False
     data_bitrate: int = 5_000_000
     options: dict[str, Any] = field(default_factory=dict)
+    #: CiA 402: how long an enabled drive's heartbeat (0x1017) may be silent before the host faults
+    #: it; None = 3 x the drives' heartbeat period, 0 = off (drivers/cia402/heartbeat.py)
+    heartbeat_timeout_ms: int | None = None
 
 
 @dataclass(frozen=True)
@@ -176,6 +179,10 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
         protocols = {k.protocol for k in joints if k.bus == j.bus}
         if len(protocols) > 1:
             raise root.error(f"joint[{i}].protocol", f"bus {j.bus} mixes protocols {sorted(protocols)}: use one protocol per bus")
+    for i, b in enumerate(buses):
+        if b.heartbeat_timeout_ms is not None and any(j.protocol != "cia402" for j in joints if j.bus == b.name):
+            raise root.error(f"bus[{i}].heartbeat_timeout_ms", f"bus {b.name} has no CiA 402 drives: MIT motors send "
+                             "no heartbeat to time out (remove the key)")
 
     ctrl_t = root.table("controller")
     name = ctrl_t.string("name", scenario.controller)
@@ -239,6 +246,15 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
 
 
 def _bus(t: Table) -> BusConfig:
+    from drivers.cia402.heartbeat import DEFAULT_HEARTBEAT_MS, default_heartbeat_timeout_ms
+
+    heartbeat_timeout_ms = None  # unset: the default, which depends on the drives' heartbeat period
+    if t.raw("heartbeat_timeout_ms", None) is not None:
+        heartbeat_timeout_ms = t.integer("heartbeat_timeout_ms", lo=0, hi=65535)
+        if 0 < heartbeat_timeout_ms <= DEFAULT_HEARTBEAT_MS:
+            raise t.error("heartbeat_timeout_ms", f"must be 0 (off) or more than the drives' heartbeat period "
+                          f"{DEFAULT_HEARTBEAT_MS} ms (0x1017), got {heartbeat_timeout_ms}; unset it for the default "
+                          f"{default_heartbeat_timeout_ms(DEFAULT_HEARTBEAT_MS)} ms")
     cfg = BusConfig(
         name=t.string("name"),
         interface=t.string("interface", "hilbus"),
@@ -247,6 +263,7 @@ def _bus(t: Table) -> BusConfig:
         fd=t.boolean("fd", False),
         data_bitrate=t.integer("data_bitrate", 5_000_000, lo=1_000_000, hi=8_000_000),
         options=t.table("options").data,
+        heartbeat_timeout_ms=heartbeat_timeout_ms,
     )
     t.finish()
     return cfg

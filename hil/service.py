@@ -174,7 +174,8 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
             bus = open_bus(g.bus)
             buses.append(bus)
             cyclic.append(host_cyclic_bus(g, bus, FrameCollector(g.bus_index, frames),
-                                         io_schedule=cfg.controller.io_schedule))
+                                         io_schedule=cfg.controller.io_schedule,
+                                         lockstep_period_s=1.0 / rate if opts.clock == "lockstep" else None))
         sink.submit_event("info", "start", f"starting {len(cyclic)} bus(es), {len(cfg.joints)} joints, "
                    f"{cfg.controller.name} at {rate:g} Hz, clock {opts.clock}", time.time_ns())
         if remote is not None and cfg.commands.wait_for_enable and not remote.wait_for_enable(None):

@@ -1,10 +1,13 @@
 """Shared rig of the CiA 402 tests: joints, a virtual python-can channel pair, and the emulated
-drives pumped in a thread (DeviceRunner) or stepped by hand on the caller's clock (Stepper)."""
+drives pumped in a thread (DeviceRunner), stepped by hand on the caller's clock (Stepper), or
+served with the arm by the plant emulator in lockstep (lockstep_plant)."""
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 import uuid
+from pathlib import Path
 from typing import Callable, Iterator
 
 import can
@@ -15,6 +18,10 @@ from drivers.cia402 import codec
 from drivers.cia402.statemachine import State402
 from drivers.scaling import JointScaling
 from virtual_bus.cia402_device import Cia402DeviceGroup
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+#: the arm3dof config's drives (configs/arm3dof.toml)
+ARM_SCALING = JointScaling(gear_ratio=10.0, counts_per_rev=16384, rated_torque_nm=1.0)
 
 S = State402
 SCALINGS = [
@@ -140,3 +147,43 @@ class Stepper:
     def command(self, node: int, controlword: int, torque: int = 0) -> None:
         self.send(0x200 + node, codec.encode_rpdo1(controlword, torque))
         self.send(0x080)
+
+
+# --- the plant emulator in lockstep: the drives' timers count the arm's time -----------------
+
+
+@contextlib.contextmanager
+def lockstep_plant(period_s: float = 1e-3) -> Iterator[tuple[can.BusABC, Cia402DeviceGroup, list[Cia402Joint]]]:
+    """(host bus, device group, joints) of the arm3dof arm behind three emulated drives, served by
+    the real Emulator in lockstep in a thread: after the first SYNC with a drive enabled, the
+    drives' heartbeats and watchdogs run on plant time, one period per SYNC (virtual_bus/emulator.py)."""
+    from hil.plant_main import build_plant
+    from hil.scenario import load_scenario
+    from virtual_bus.emulator import EmulatedBus, Emulator, SilenceableBus
+
+    plant = build_plant(load_scenario(CONFIGS / "scenarios" / "arm3dof.toml"))
+    joints = [Cia402Joint(f"joint{i + 1}", i + 1, ARM_SCALING) for i in range(3)]
+    pair = virtual_pair()
+    host, device = next(pair)
+    tx = SilenceableBus(device)
+    group = Cia402DeviceGroup(tx, joints)
+    emulator = Emulator(plant, [EmulatedBus(bus=device, group=group, indices=(0, 1, 2), silencer=tx)],
+                        clock="lockstep", period_s=period_s)
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            emulator.run()
+        except BaseException as err:  # noqa: BLE001 - surfaced below
+            errors.append(err)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield host, group, joints
+    finally:
+        emulator.stop()
+        thread.join(timeout=5)
+        emulator.close()
+        next(pair, None)  # shuts both ends down
+    assert not thread.is_alive() and not errors, errors

@@ -8,6 +8,8 @@ through `_send` (counters + frame sink); inbound, the only frames handed to
 every other frame it meets to the same decoder as the cyclic path. canopen thus provides SDO
 (expedited/segmented, abort codes), NMT commands, the object dictionary from the EDS and the
 PDO map writes, while the cyclic path (SYNC, RPDO1, TPDO1/2, EMCY, heartbeat) is our own lean code.
+Heartbeats both ways (the host's own, its consumer of the drives') are drivers/cia402/heartbeat.py,
+checked right after each drain of the receive queue.
 
 Start-up per drive (drivers/cia402/startup.py): device type, rated torque, CST mode, PDO
 mapping read back, heartbeat and watchdog settings over SDO; NMT start; then the 402 enable
@@ -26,6 +28,7 @@ import numpy as np
 from drivers.base import BusCounters, DriveLifecycle, DriveStatus, FrameSink
 from drivers.cia402 import codec
 from drivers.cia402.codec import CobBase, NmtCommand, NmtState
+from drivers.cia402.heartbeat import DEFAULT_HEARTBEAT_MS, HostHeartbeats
 from drivers.cia402.host_canopen import SDO_ATTEMPTS, DriveSdo, HostNetwork, HostNode
 from drivers.cia402.objects import DEFAULT_EDS_PATH, Cia402Joint
 from drivers.cia402.startup import PDO_NOT_VALID, check_bus_options, configure_drive, enable_all
@@ -51,7 +54,12 @@ SYNC_MODES = ("in_cycle", "after_commands", "ahead")
 
 
 class Cia402Bus:
-    """CiA 402 CST drives on one CAN bus, run cyclically by the host loop (drivers.base.CyclicBus)."""
+    """CiA 402 CST drives on one CAN bus, run cyclically by the host loop (drivers.base.CyclicBus).
+
+    heartbeat_ms: the drives' producer time 0x1017 (and the host's own period); heartbeat_timeout_ms:
+    how long an active drive may be silent (None: 3 x heartbeat_ms; 0: off); lockstep_period_s:
+    the plant time one begin_cycle stands for in lockstep (None: the wall clock, as on real drives).
+    """
 
     #: Per-transition timeout of the enable sequence (canopen p402 uses the same values).
     # canopen p402 uses 0.4 s; a lost SDO answer on a noisy bus costs one sdo_timeout more
@@ -67,9 +75,11 @@ class Cia402Bus:
         eds_path: str | None = None,
         frame_sink: FrameSink | None = None,
         sdo_timeout: float = 0.2,
-        heartbeat_ms: int = 100,
+        heartbeat_ms: int = DEFAULT_HEARTBEAT_MS,
         master_node_id: int = 127,
         sync: str = "in_cycle",
+        heartbeat_timeout_ms: int | None = None,
+        lockstep_period_s: float | None = None,
     ) -> None:
         self._joints = tuple(joints)
         check_bus_options(name, self._joints, heartbeat_ms, master_node_id)
@@ -109,8 +119,10 @@ class Cia402Bus:
             self._routes[codec.cob_id(CobBase.SDO_TX, j.node_id)] = (_KIND_SDO, i)
         self._fresh = [False] * n
         self._missing = n
-        self._produce_heartbeat = any(j.heartbeat_consumer_ms for j in self._joints)
-        self._next_heartbeat = 0.0
+        self._heartbeats = HostHeartbeats(
+            n, bus=name, producer_ms=heartbeat_ms, timeout_ms=heartbeat_timeout_ms, master_id=master_node_id,
+            produce=any(j.heartbeat_consumer_ms for j in self._joints), lockstep_period_s=lockstep_period_s,
+        )
         self._active = False
         self._started = False
         self._configured = False
@@ -176,6 +188,7 @@ class Cia402Bus:
 
     def _on_heartbeat(self, i: int, state: NmtState) -> None:
         self._nmt[i] = state
+        self._heartbeats.heard(i, state)
         on_heartbeat(self._status[i], state)
 
     def _pump(self, done: Callable[[], bool], deadline: float) -> bool:
@@ -190,11 +203,7 @@ class Cia402Bus:
         return True
 
     def _maybe_heartbeat(self) -> None:
-        if self._produce_heartbeat:
-            now = time.monotonic()
-            if now >= self._next_heartbeat:
-                self._send(0x700 + self._master_id, codec.encode_heartbeat(NmtState.OPERATIONAL))
-                self._next_heartbeat = now + self._heartbeat_ms / 1000.0
+        self._heartbeats.produce(self._send)
 
     # --- SDO ---------------------------------------------------------------------------
 
@@ -259,8 +268,12 @@ class Cia402Bus:
             status.lifecycle = DriveLifecycle.ACTIVE
             status.fault, status.fault_text = False, ""
         self._active = True
+        self._heartbeats.started()
         if self._pipelined or self._sync_ahead:
             self._sync()  # the first cycle reads the answers to this one
+        else:
+            self._drain_late()
+            self._heartbeats.check(self._status)
 
     # --- cyclic ------------------------------------------------------------------------
 
@@ -269,6 +282,7 @@ class Cia402Bus:
 
         sync "ahead": the answers to the last SYNC that are in are this cycle's feedback; then SYNC.
         """
+        self._heartbeats.cycle()
         if self._pipelined:
             self._maybe_heartbeat()
             return
@@ -276,6 +290,7 @@ class Cia402Bus:
             self._reset_fresh()
             while (msg := self._bus.recv(0.0)) is not None:
                 self._on_frame(msg, cyclic=True)
+            self._heartbeats.check(self._status)
             self._send(codec.Broadcast.SYNC, b"")
             self._maybe_heartbeat()
             return
@@ -288,10 +303,14 @@ class Cia402Bus:
             fresh[i] = False
         self._missing = len(fresh)
 
-    def _sync(self) -> None:
-        """Take what is still queued (as late), then SYNC: the TPDOs after it are this cycle's."""
+    def _drain_late(self) -> None:
         while (msg := self._bus.recv(0.0)) is not None:
             self._on_frame(msg, cyclic=False)
+
+    def _sync(self) -> None:
+        """Take what is still queued (as late), then SYNC: the TPDOs after it are this cycle's."""
+        self._drain_late()
+        self._heartbeats.check(self._status)
         self._reset_fresh()
         self._send(codec.Broadcast.SYNC, b"")
 
@@ -336,6 +355,11 @@ class Cia402Bus:
             self._send(self._rpdo_ids[i], codec.encode_rpdo1(Controlword.ENABLE_OPERATION, permille))
         if self._pipelined:
             self._sync()  # the drives latch these commands at this SYNC and sample for the next cycle
+
+    @property
+    def heartbeat_timeout_ms(self) -> int:
+        """The host's consumer time for the drives' heartbeats (0 = off)."""
+        return self._heartbeats.consumer.timeout_ms
 
     def statuses(self) -> list[DriveStatus]:
         return [dataclasses.replace(s) for s in self._status]

@@ -22,8 +22,9 @@ class Cia402Joint:
         for this long while OPERATION ENABLED -> the drive faults (EMCY 0x8250). 0 = off.
         Start cycling promptly after start(): the watchdog runs from the last enable frame.
     heartbeat_consumer_ms: the drive's heartbeat consumer time for the host's heartbeat
-        (0x1016:1); the host then produces its heartbeat. 0 = off (the default, because in
-        lockstep emulation the plant's clock is not the host's wall clock).
+        (0x1016:1); the host then produces its heartbeat, on the clock the drive's timers run on
+        (drivers/cia402/heartbeat.py: the wall, or the loop's cycles in lockstep). 0 = off (the
+        default). The host's consumer of the drive's own heartbeat is per bus (Cia402Bus).
     max_torque_permille: 0x6072, per mille of rated torque; the host saturates commands to it
         and writes it to the drive. None = int16 range only, 0x6072 not written.
     abort_connection_option: 0x6007, the drive's reaction to losing the host's heartbeat or

@@ -1,7 +1,8 @@
 """What a drive's statusword, EMCY and heartbeat mean for its DriveStatus (the supervisor's view).
 
 Pure (no bus, no clock): drivers.cia402.drive.Cia402Bus decodes the frames and keeps the last
-402 and NMT state per drive; these functions only update the status record in place.
+402 and NMT state per drive, and when each heartbeat came (drivers/cia402/heartbeat.py); these
+functions only update the status record in place, or decide from times they are given.
 """
 from __future__ import annotations
 
@@ -41,3 +42,24 @@ def on_heartbeat(status: DriveStatus, state: NmtState) -> None:
         status.fault = True
         status.fault_text = "drive rebooted (boot-up)" if state == NmtState.BOOT_UP else f"drive NMT {state.name}"
         status.lifecycle = DriveLifecycle.FAULT
+
+
+def heartbeat_overdue(last_heard_s: float, now_s: float, timeout_ms: int) -> bool:
+    """Has a producer last heard at last_heard_s been silent longer than timeout_ms at now_s?
+
+    The CiA 301 consumer rule, on whatever clock the caller keeps (drivers/cia402/heartbeat.py
+    says which); 0 ms is off.
+    """
+    return timeout_ms > 0 and (now_s - last_heard_s) * 1000.0 > timeout_ms
+
+
+def on_heartbeat_silence(status: DriveStatus, *, bus: str, silence_s: float, timeout_ms: int) -> None:
+    """An active drive whose heartbeat is overdue is faulted (the supervisor stops on it)."""
+    if status.lifecycle != DriveLifecycle.ACTIVE:
+        return
+    status.fault = True
+    status.fault_text = (
+        f"no heartbeat from {status.joint} (node {status.node_id}) on {bus} for {silence_s * 1000.0:.0f} ms "
+        f"(heartbeat timeout {timeout_ms} ms)"
+    )
+    status.lifecycle = DriveLifecycle.FAULT
