@@ -24,7 +24,14 @@ from virtual_bus.cia402_device import Cia402DeviceGroup
 
 from _cia402_rig import CONFIGS, DeviceRunner, lockstep_plant, make_joints, plant_formula, virtual_pair
 
-MESSAGE = re.compile(r"no heartbeat from (\S+) \(node (\d+)\) on (\S+) for (\d+) ms \(heartbeat timeout (\d+) ms\)")
+MESSAGE = re.compile(r"no heartbeat on (\S+) for (\d+) ms \(heartbeat timeout (\d+) ms\)")
+
+
+def _silence(status: DriveStatus) -> tuple[str, int, str, int, int]:
+    """(joint, node, bus, silent ms, timeout ms) of a heartbeat-silence fault."""
+    match = MESSAGE.fullmatch(status.fault_text)
+    assert match, status.fault_text
+    return status.joint, status.node_id, match.group(1), int(match.group(2)), int(match.group(3))
 
 
 @pytest.fixture
@@ -47,7 +54,7 @@ def test_silence_faults_only_an_active_drive_and_names_joint_node_bus_and_times(
     status = DriveStatus(joint="joint1", node_id=1, lifecycle=DriveLifecycle.ACTIVE, state="OPERATION ENABLED")
     on_heartbeat_silence(status, bus="can0", silence_s=0.312, timeout_ms=300)
     assert status.fault and status.lifecycle == DriveLifecycle.FAULT
-    assert status.fault_text == "no heartbeat from joint1 (node 1) on can0 for 312 ms (heartbeat timeout 300 ms)"
+    assert status.fault_text == "no heartbeat on can0 for 312 ms (heartbeat timeout 300 ms)"
     idle = DriveStatus(joint="joint2", node_id=2, lifecycle=DriveLifecycle.INACTIVE)
     on_heartbeat_silence(idle, bus="can0", silence_s=5.0, timeout_ms=300)
     assert not idle.fault and idle.lifecycle == DriveLifecycle.INACTIVE
@@ -152,10 +159,9 @@ def test_active_drive_whose_heartbeat_stops_while_its_pdos_go_on_is_faulted(buse
         _cycle_until_faulted(bus, 3)
         statuses = bus.statuses()
         faulted = statuses[1]
-        match = MESSAGE.fullmatch(faulted.fault_text)
-        assert match, faulted.fault_text
-        assert match.group(1, 2, 3, 5) == ("j1", "2", "can7", "250")
-        assert int(match.group(4)) >= 250
+        joint, node, bus_name, silent_ms, timeout_ms = _silence(faulted)
+        assert (joint, node, bus_name, timeout_ms) == ("j1", 2, "can7", 250)
+        assert silent_ms >= 250
         assert faulted.lifecycle == DriveLifecycle.FAULT and faulted.state == "OPERATION ENABLED"
         # the drives still beating were never faulted (no false timeout in the same run)
         assert [(s.fault, s.lifecycle) for s in (statuses[0], statuses[2])] == [(False, DriveLifecycle.ACTIVE)] * 2
@@ -176,7 +182,7 @@ def test_drive_silent_before_the_loop_cycles_is_faulted(buses) -> None:
         bus.write_object("j0", Od.PRODUCER_HEARTBEAT_TIME, 0, 0)
         bus.start(timeout=3.0)
         _cycle_until_faulted(bus, 2)
-        assert MESSAGE.fullmatch(bus.statuses()[0].fault_text).group(1, 2, 3) == ("j0", "4", "can0")
+        assert _silence(bus.statuses()[0])[:3] == ("j0", 4, "can0")
         assert not bus.statuses()[1].fault
         bus.stop()
 
@@ -236,7 +242,8 @@ def test_lockstep_heartbeat_timeout_counts_plant_time() -> None:
         cycles = _lockstep_cycles(bus, 1000)
         assert 200 - 50 - 2 <= cycles <= 200 + 2, cycles
         status = bus.statuses()[2]
-        assert MESSAGE.fullmatch(status.fault_text).group(1, 2, 3, 5) == ("joint3", "3", "can0", "200")
+        joint, node, bus_name, _, timeout_ms = _silence(status)
+        assert (joint, node, bus_name, timeout_ms) == ("joint3", 3, "can0", 200)
         assert [s.fault for s in bus.statuses()] == [False, False, True]
         bus.stop()
 

@@ -42,8 +42,10 @@ _NMT_BY_NAME = {
     "PRE-OPERATIONAL": NmtState.PRE_OPERATIONAL,
 }
 _SUPPORTED_MODES = (0, 10)  # no mode, cyclic synchronous torque
-#: how far ahead poll() says it is next due when nothing is (no heartbeat, no watchdog)
-POLL_IDLE_S = 1.0
+#: how far ahead poll() says it is next due when nothing is (no heartbeat, no watchdog): also how
+#: late a timer set up by an SDO write (0x1017 heartbeat, 0x1016 consumer, RPDO event timers) can
+#: start, since the write does not reschedule the poll; 50 ms costs 20 polls a second
+POLL_IDLE_S = 0.05
 
 
 class EmulatedDrive:

@@ -54,12 +54,13 @@ def heartbeat_overdue(last_heard_s: float, now_s: float, timeout_ms: int) -> boo
 
 
 def on_heartbeat_silence(status: DriveStatus, *, bus: str, silence_s: float, timeout_ms: int) -> None:
-    """An active drive whose heartbeat is overdue is faulted (the supervisor stops on it)."""
+    """An active drive whose heartbeat is overdue is faulted (the supervisor stops on it). The
+    text names the bus and the times; the joint and node are the status's own (the loop's stop
+    message puts them in front, as for every drive fault)."""
     if status.lifecycle != DriveLifecycle.ACTIVE:
         return
     status.fault = True
     status.fault_text = (
-        f"no heartbeat from {status.joint} (node {status.node_id}) on {bus} for {silence_s * 1000.0:.0f} ms "
-        f"(heartbeat timeout {timeout_ms} ms)"
+        f"no heartbeat on {bus} for {silence_s * 1000.0:.0f} ms (heartbeat timeout {timeout_ms} ms)"
     )
     status.lifecycle = DriveLifecycle.FAULT
