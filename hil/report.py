@@ -1,12 +1,12 @@
 """`hil report RUN.mcap --out DIR`: PNG plots and a markdown summary of one recorded run.
 
-Reads the run with hil.readback (so a truncated recording still reports, and says so), plots
-with matplotlib's object API (``Figure``, no pyplot global state, no display needed), and
-computes per-joint metrics with controller.metrics.compute_metrics (the same numbers as
-``hil demo --json``). Bus load is bit time on the wire per time bin: each recorded frame's
-length comes from virtual_bus.timing (the kernel's can_frame_bits count, CAN FD phases at
-their own rates), divided by the bus bit rate (from the run's config when it can be found,
-else ``--bitrate``, else 1 Mbit/s, and the summary says which).
+Reads the run window by window with hil.readback_stream (so a truncated recording still
+reports, and says so, and a long run is never held whole: only the cycle fields the report uses
+are kept, ≈ 170 bytes per cycle for 3 joints, and the frames are binned as they come,
+hil.report_bus), plots with matplotlib's object API (``Figure``, no pyplot global state, no
+display needed), and computes per-joint metrics with controller.metrics.compute_metrics (the
+same numbers as ``hil demo --json``). Bus load uses the bus bit rate from the run's config when
+it can be found, else ``--bitrate``, else 1 Mbit/s, and the summary says which.
 """
 from __future__ import annotations
 
@@ -14,15 +14,19 @@ import json
 import math
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.lib.recfunctions import repack_fields
 
 from hil.errors import HilError
-from hil.readback import Recording, read_run
-from hil.record import FRAME_FLAG_BRS, FRAME_FLAG_ERROR, FRAME_FLAG_EXTENDED, FRAME_FLAG_FD, FRAME_FLAG_REMOTE
+from hil.readback_stream import RunStream
+from hil.report_bus import BusLoad, frame_seconds
 from hil.telemetry import LogLevel
+
+__all__ = ["PLOTS", "REPORT_FIELDS", "ReportRun", "frame_seconds", "make_report", "read_for_report"]
 
 DEFAULT_BITRATE = 1_000_000.0
 DEFAULT_DATA_BITRATE = 5_000_000.0
@@ -34,9 +38,59 @@ PLOTS = {"tracking_error": "tracking_error.png", "torque": "torque.png", "gain":
          "lateness": "lateness.png", "bus_load": "bus_load.png"}
 
 
-def _run_config(rec: Recording) -> Any | None:
+#: The cycle fields a report uses (the rest of a cycle record is not kept while reading).
+REPORT_FIELDS = ("seq", "stamp_ns", "t", "late_ns", "io_ns", "compute_ns", "missing", "overrun", "flags",
+                 "e", "k", "tau_ctrl", "tau_cmd", "tau_meas")
+
+
+@dataclass
+class ReportRun:
+    """What a report needs of a run: its description, its cycles (REPORT_FIELDS), events, bus load."""
+
+    path: str
+    robot: str
+    joint_names: list[str]
+    bus_names: list[str]
+    metadata: dict[str, dict[str, str]]
+    complete: bool
+    error: str
+    cycles: np.ndarray
+    events: np.ndarray
+    load: dict[str, Any]
+
+    def gaps(self) -> list[tuple[int, int]]:
+        """(first missing seq, count) for each hole in the cycle sequence."""
+        seq = self.cycles["seq"].astype(np.int64)
+        jumps = np.flatnonzero(np.diff(seq) != 1)
+        return [(int(seq[i] + 1), int(seq[i + 1] - seq[i] - 1)) for i in jumps]
+
+
+def read_for_report(recording: str | os.PathLike[str], bitrate: float | None, bin_s: float) -> tuple[ReportRun, Any, str]:
+    """The run (every part), read in windows; with its config (None if gone) and where the bus
+    bit rates came from."""
+    stream = RunStream(recording)  # a run split into parts is reported whole
+    try:
+        cfg = _run_config(stream.metadata)
+        rates, rate_source = _rates(stream.bus_names, cfg, bitrate)
+        load = BusLoad(stream.bus_names or ["bus0"], rates, bin_s)
+        cycles, events = [], []
+        for window in stream.windows():
+            c = window.cycles
+            load.add(c["seq"], c["t"], window.frames)
+            cycles.append(repack_fields(c[list(REPORT_FIELDS)]))
+            events.append(window.events)
+    finally:
+        stream.close()
+    c = np.concatenate(cycles)
+    run = ReportRun(path=stream.path, robot=stream.robot, joint_names=stream.joint_names,
+                    bus_names=stream.bus_names, metadata=stream.metadata, complete=stream.complete,
+                    error=stream.error, cycles=c, events=np.concatenate(events), load=load.result(c["t"]))
+    return run, cfg, rate_source
+
+
+def _run_config(metadata: dict[str, dict[str, str]]) -> Any | None:
     """The service config the run was started with, if its path is in the metadata and still loads."""
-    path = rec.metadata.get("hil.run", {}).get("config")
+    path = metadata.get("hil.run", {}).get("config")
     if not path or not os.path.isfile(path):
         return None
     try:
@@ -47,28 +101,8 @@ def _run_config(rec: Recording) -> Any | None:
         return None
 
 
-def frame_seconds(frames: np.ndarray, bitrate: float, data_bitrate: float) -> np.ndarray:
-    """Seconds each FRAME_DTYPE row occupied its bus (nominal bit stuffing), computed once per frame kind."""
-    from virtual_bus.timing import ERROR_FRAME_BITS, duration_s
-
-    flags = frames["flags"].astype(np.int64)
-    fd = (flags & FRAME_FLAG_FD) != 0
-    length = np.where(fd, frames["dlc"], np.where((flags & FRAME_FLAG_REMOTE) != 0, 0, np.minimum(frames["dlc"], 8)))
-    kind = (flags & (FRAME_FLAG_FD | FRAME_FLAG_EXTENDED | FRAME_FLAG_BRS | FRAME_FLAG_ERROR)) * 256 + length
-    out = np.zeros(len(frames))
-    for k in np.unique(kind):
-        f, n = int(k) // 256, int(k) % 256
-        if f & FRAME_FLAG_ERROR:
-            sec = ERROR_FRAME_BITS / bitrate
-        else:
-            sec = duration_s(bool(f & FRAME_FLAG_FD), bool(f & FRAME_FLAG_EXTENDED), n, bool(f & FRAME_FLAG_BRS),
-                             bitrate, data_bitrate)
-        out[kind == k] = sec
-    return out
-
-
-def _rates(rec: Recording, cfg: Any | None, bitrate: float | None) -> tuple[list[tuple[float, float]], str]:
-    names = rec.bus_names or ["bus0"]
+def _rates(bus_names: list[str], cfg: Any | None, bitrate: float | None) -> tuple[list[tuple[float, float]], str]:
+    names = bus_names or ["bus0"]
     if bitrate is not None:
         return [(float(bitrate), DEFAULT_DATA_BITRATE)] * len(names), f"--bitrate {int(bitrate)} bit/s"
     if cfg is not None:
@@ -78,30 +112,7 @@ def _rates(rec: Recording, cfg: Any | None, bitrate: float | None) -> tuple[list
     return [(DEFAULT_BITRATE, DEFAULT_DATA_BITRATE)] * len(names), f"default {int(DEFAULT_BITRATE)} bit/s (config not found)"
 
 
-def bus_load(rec: Recording, rates: Sequence[tuple[float, float]], bin_s: float) -> dict[str, Any]:
-    """Per bus: load per time bin (fraction of wire time), mean load over the run, frame counts."""
-    c = rec.cycles
-    t = c["t"]
-    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1e-3
-    span = float(t[-1] - t[0]) + dt if len(t) else 0.0
-    fr = rec.frames
-    ft = np.interp(fr["cycle"].astype(float), c["seq"].astype(float), t) if len(t) and len(fr) else np.zeros(len(fr))
-    n_bins = max(1, int(math.ceil(span / bin_s))) if span > 0 else 1
-    edges = (t[0] if len(t) else 0.0) + np.arange(n_bins + 1) * bin_s
-    out: dict[str, Any] = {"bin_s": bin_s, "edges": edges, "span_s": span, "buses": {}}
-    for i, name in enumerate(rec.bus_names or ["bus0"]):
-        sel = fr["bus"] == i
-        secs = frame_seconds(fr[sel], *rates[i])
-        per_bin, _ = np.histogram(ft[sel], bins=edges, weights=secs)
-        widths = np.minimum(edges[1:], edges[0] + span) - edges[:-1]
-        out["buses"][name] = {
-            "load": per_bin / np.where(widths > 0, widths, bin_s), "mean": float(secs.sum() / span) if span else 0.0,
-            "frames_tx": int((fr["tx"][sel] == 1).sum()), "frames_rx": int((fr["tx"][sel] == 0).sum()),
-            "bitrate": rates[i][0]}
-    return out
-
-
-def timing_stats(rec: Recording) -> dict[str, dict[str, float]]:
+def timing_stats(rec: ReportRun) -> dict[str, dict[str, float]]:
     """Percentiles [µs] of wake-up lateness, I/O and compute time over every recorded cycle."""
     c = rec.cycles
     out = {}
@@ -135,7 +146,7 @@ def _joint_plot(path: Path, t: np.ndarray, series: dict[str, np.ndarray], names:
     fig.savefig(path, dpi=100)
 
 
-def _plots(out: Path, rec: Recording, load: dict[str, Any]) -> dict[str, str]:
+def _plots(out: Path, rec: ReportRun, load: dict[str, Any]) -> dict[str, str]:
     from matplotlib.figure import Figure
 
     c, names = rec.cycles, rec.joint_names
@@ -198,17 +209,15 @@ def make_report(recording: str | os.PathLike[str], out_dir: str | os.PathLike[st
     """
     if bin_s <= 0:
         raise HilError(f"--bin: {bin_s} must be > 0 seconds")
-    rec = read_run(recording)  # a run split into parts is reported whole
+    rec, cfg, rate_source = read_for_report(recording, bitrate, bin_s)
     if len(rec.cycles) < 2:
         raise HilError(f"{rec.path}: only {len(rec.cycles)} complete cycle(s) recorded; nothing to report")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = _run_config(rec)
     run = rec.metadata.get("hil.run", {})
     if steady_after_s is None:
         steady_after_s = cfg.scenario.steady_after_s if cfg is not None else DEFAULT_STEADY_AFTER_S
-    rates, rate_source = _rates(rec, cfg, bitrate)
-    load = bus_load(rec, rates, bin_s)
+    load = rec.load
     timing = timing_stats(rec)
     c = rec.cycles
     try:

@@ -104,3 +104,41 @@ def test_report_refuses_what_it_cannot_read(tmp_path):
     McapRecorder(empty, robot="arm", joint_names=JOINTS).finish()
     with pytest.raises(HilError, match="nothing to report"):
         make_report(empty, tmp_path / "r2")
+
+
+def test_bus_load_fed_in_windows_equals_one_window(run_mcap):
+    """The report bins frames window by window (hil.report_bus): any split gives the bins of
+    one pass, and frames of a cycle that was not recorded still land next to their neighbours."""
+    from hil.report_bus import BusLoad
+
+    _, cycles, frames = run_mcap
+    kept = cycles[cycles["seq"] != 1234]  # one cycle lost; its frames are still on the wire
+    rates = [(500_000.0, 2_000_000.0), (1_000_000.0, 5_000_000.0)]
+    whole = BusLoad(BUSES, rates, 0.05)
+    whole.add(kept["seq"], kept["t"], frames)
+    split = BusLoad(BUSES, rates, 0.05)
+    for lo, hi in ((0, 7), (7, 1234), (1234, 1990), (1990, N + 1)):
+        c = kept[(kept["seq"] >= lo) & (kept["seq"] < hi)]
+        split.add(c["seq"], c["t"], frames[(frames["cycle"] >= lo) & (frames["cycle"] < hi)])
+    a, b = whole.result(kept["t"]), split.result(kept["t"])
+    for name in BUSES:
+        assert np.allclose(a["buses"][name]["load"], b["buses"][name]["load"], rtol=1e-12, atol=0)
+        assert a["buses"][name]["load"].max() > 0
+        assert {k: v for k, v in a["buses"][name].items() if k != "load"} == pytest.approx(
+            {k: v for k, v in b["buses"][name].items() if k != "load"})
+
+
+def test_a_run_in_parts_is_reported_whole(tmp_path):
+    from hil.recording_parts import PartedRecorder
+
+    cycles = make_cycles(2500, len(JOINTS))
+    frames = make_frames(cycles, len(JOINTS), n_buses=2)
+    rec = PartedRecorder(tmp_path / "run.mcap", robot="arm", joint_names=JOINTS, bus_names=BUSES,
+                         metadata={"rate_hz": "1000"}, part_s=1.0)
+    for i in range(0, len(cycles), 50):
+        rec.write_cycles(cycles[i:i + 50], frames[(frames["cycle"] >= i) & (frames["cycle"] < i + 50)])
+    rec.finish()
+    assert len(rec.parts) == 3
+    result = make_report(tmp_path / "run.mcap", tmp_path / "r", bitrate=500_000)
+    assert result["cycles"] == 2500 and result["complete"]
+    assert result["bus"]["can0"]["frames_tx"] == int(((frames["bus"] == 0) & (frames["tx"] == 1)).sum())
