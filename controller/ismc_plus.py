@@ -29,6 +29,13 @@ law is a weak proportional loop on S, and an unknown 1 kg payload leaves a stead
    instead of running it to K_max.
 
 K is the paper's eq. 15 with the same clamps (controller.ismc.adaptive_gain).
+
+3. Optional (``velocity_filter_hz``, off by default): a first-order low-pass on the measured
+   q̇ in front of the law, dq_f ← dq_f + α (q̇ − dq_f), α = 1 − exp(−2π f_c dt), started at the
+   first sample. For drives whose velocity is coarse: an MIT motor's 12-bit velocity makes each
+   count ω_s·M̂_ii·0.006 rad/s of torque, so the command dithers; 40 Hz halves the torque's
+   total variation on arm3dof at the same accuracy (docs/controllers.md), 20 Hz is too much lag
+   for the default ω_s. The filtered velocity feeds S, τ_eq and Ĉ alike.
 """
 from __future__ import annotations
 
@@ -48,7 +55,7 @@ from controller.sliding import sliding_terms
 ISMC_PLUS_KEYS = {
     "lam": "lambda", "K0": "K0", "delta": "delta", "psi": "psi", "K_max": "K_max", "I_min": "I_min",
     "I_max": "I_max", "omega_s": "omega_s", "omega_i": "omega_i", "z_max": "z_max",
-    "delay_periods": "delay_periods",
+    "delay_periods": "delay_periods", "velocity_filter_hz": "velocity_filter_hz",
 }
 
 #: Default layer bandwidth as a share of the sampling rate with a one-period delay: dt·ω_s = 0.4
@@ -84,6 +91,8 @@ class ISMCPlusParams:
     #: the loop's delay from sample to actuation [periods]: 1 sequential, 2 overlapped (hil.config
     #: sets it from io_schedule); only the default ω_s depends on it
     delay_periods: int = 1
+    #: cut-off of the low-pass on the measured velocity [Hz] per joint (0: none, the default)
+    velocity_filter_hz: VectorLike = 0.0
 
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen init)
@@ -95,13 +104,16 @@ class ISMCPlusParams:
         put("omega_s", None if self.omega_s is None else vector("omega_s", self.omega_s, gt=0.0))
         put("omega_i", vector("omega_i", self.omega_i, ge=0.0))
         put("z_max", vector("z_max", self.z_max, ge=0.0))
+        put("velocity_filter_hz", vector("velocity_filter_hz", self.velocity_filter_hz, ge=0.0))
 
 
 @dataclass(frozen=True, eq=False)
 class ISMCPlusState(ControlState):
-    """ControlState (integral = the paper's I) plus z, the integrator's torque [N·m]."""
+    """ControlState (integral = the paper's I) plus z, the integrator's torque [N·m], and dq_f,
+    the filtered velocity [rad/s] (empty before the first sample or without the filter)."""
 
     z: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    dq_f: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 class ISMCPlus:
@@ -129,6 +141,20 @@ class ISMCPlus:
         self.n_joints = model.n_joints
         self._consts = (params.lam, params.psi, params.I_min, params.I_max, params.delta, params.K0, params.K_max,
                         np.log(params.K_max), params.omega_s, params.omega_i, params.z_max, -params.z_max)
+        self._filtered = bool(np.any(params.velocity_filter_hz > 0.0))
+        self._alpha = self._filter_gain(dt)
+
+    def _filter_gain(self, dt: float) -> np.ndarray:
+        """α per joint for a step of dt (1 where the filter is off: the sample itself)."""
+        fc = self.params.velocity_filter_hz
+        return np.where(fc > 0.0, -np.expm1(-2.0 * math.pi * fc * dt), 1.0)
+
+    def filtered_velocity(self, state: ISMCPlusState, dq: np.ndarray, dt: float) -> np.ndarray:
+        """The low-passed velocity after this sample (the sample itself at the first one)."""
+        if state.dq_f.size == 0:
+            return dq.copy()
+        alpha = self._alpha if dt == self.dt else self._filter_gain(dt)
+        return state.dq_f + alpha * (dq - state.dq_f)
 
     def initial_state(self) -> ISMCPlusState:
         n = self.n_joints
@@ -144,6 +170,9 @@ class ISMCPlus:
         lam, psi, I_min, I_max, delta, K0, K_max, log_K_max, omega_s, omega_i, z_max, neg_z_max = self._consts
         absolute, maximum, minimum = np.abs, np.maximum, np.minimum
         q, dq = measurement.q, measurement.dq
+        dq_f = state.dq_f
+        if self._filtered:
+            dq = dq_f = self.filtered_velocity(state, dq, dt)
         e = q - reference.q
         de = dq - reference.dq
         M, C, g = self.model.dynamics(q, dq)
@@ -179,7 +208,7 @@ class ISMCPlus:
         minimum(tau_lin, gain, out=tau_lin)
         tau -= tau_lin
         tau -= z
-        return tau, ISMCPlusState(e=e, s=s, k=gain, integral=integral, z=z)
+        return tau, ISMCPlusState(e=e, s=s, k=gain, integral=integral, z=z, dq_f=dq_f)
 
     def _step_reference(self, state: ISMCPlusState, measurement: Measurement, reference: Reference,
                         dt: float) -> tuple[np.ndarray, ISMCPlusState]:
@@ -187,6 +216,10 @@ class ISMCPlus:
         statement :meth:`step` must reproduce bit for bit."""
         check_dt(dt)
         p = self.params
+        dq_f = state.dq_f
+        if self._filtered:
+            dq_f = self.filtered_velocity(state, measurement.dq, dt)
+            measurement = Measurement(measurement.q, dq_f)
         terms = sliding_terms(self.model, measurement, reference, p.lam)
         integral = np.clip(state.integral + (np.abs(terms.s) - p.psi) * dt, p.I_min, p.I_max)
         gain = adaptive_gain(np.abs(terms.e), integral, p.delta, p.K0, p.K_max)
@@ -194,4 +227,4 @@ class ISMCPlus:
         linear = np.abs(tau_lin) < gain
         z = np.clip(state.z + np.where(linear, p.omega_i * tau_lin * dt, 0.0), -p.z_max, p.z_max)
         tau = terms.tau_eq - np.clip(tau_lin, -gain, gain) - z
-        return tau, ISMCPlusState(e=terms.e, s=terms.s, k=gain, integral=integral, z=z)
+        return tau, ISMCPlusState(e=terms.e, s=terms.s, k=gain, integral=integral, z=z, dq_f=dq_f)

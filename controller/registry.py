@@ -100,6 +100,24 @@ def make_controller(name: str, model: RobotModel, dt: float, overrides: Mapping[
     return spec.cls(model, spec.params_cls(**kwargs), dt, name=name)
 
 
+#: Parameters added after runs were recorded, with the value that reproduces how those runs
+#: ran: a record without the key ran as if it had this value (see :func:`as_recorded`).
+ADDED_PARAMETERS: dict[str, float] = {"velocity_filter_hz": 0.0}
+
+
+def as_recorded(params: Mapping[str, object], recorded: Mapping[str, object]) -> dict[str, object]:
+    """``params`` without the ADDED_PARAMETERS that ``recorded`` lacks and that are at their
+    neutral value, so a run recorded before a parameter existed compares equal."""
+    out = dict(params)
+    for key, neutral in ADDED_PARAMETERS.items():
+        value = out.get(key)
+        if key not in recorded and value is not None:
+            values = value if isinstance(value, list) else [value]
+            if all(v == neutral for v in values):
+                del out[key]
+    return out
+
+
 def params_dict(controller: Controller) -> dict[str, object]:
     """Every parameter the controller uses (defaults resolved), JSON-serialisable, by public key."""
     keys = getattr(controller, "PARAM_KEYS", None)

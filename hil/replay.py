@@ -130,7 +130,7 @@ def replay(path: str | os.PathLike[str], *, config: str | None = None, faults: t
 
 
 def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tuple[str, ...]) -> ReplayResult:
-    from controller.registry import params_dict
+    from controller.registry import as_recorded, params_dict
     from hil.buses import command_lag, group_joints
     from hil.faults import NanAfter, controller_faults, plan_faults
     from hil.pacing import make_pacer
@@ -158,7 +158,7 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
     if specs:
         result.notes.append(f"controller faults applied: {', '.join(specs)}")
     controller = _build_controller(cfg, name, params, rate)
-    rebuilt = params_dict(controller)
+    rebuilt = as_recorded(params_dict(controller), params)  # a parameter added since: at its old value
     if injected.nan_from_s is not None:
         controller = NanAfter(controller, injected.nan_from_s)
     if rebuilt != params:

@@ -99,10 +99,11 @@ def test_unknown_payload_no_steady_error_and_no_gain_runaway():
     assert max(plus["tv_per_s"]) < 10.0
 
 
-def test_fast_step_is_the_reference_statement_bit_for_bit(model: RobotModel) -> None:
+@pytest.mark.parametrize("extra", [{}, {"velocity_filter_hz": [40.0, 0.0, 80.0]}])
+def test_fast_step_is_the_reference_statement_bit_for_bit(model: RobotModel, extra: dict) -> None:
     """step() is sliding_terms + adaptive_gain + np.clip written out without wrappers: the
     same numbers, tick after tick, through saturation, the integrator's clamp and back."""
-    ctrl = make_controller("ismc_plus", model, DT, {"z_max": 0.5})
+    ctrl = make_controller("ismc_plus", model, DT, {"z_max": 0.5, **extra})
     rng = np.random.default_rng(7)
     fast = slow = ctrl.initial_state()
     clamped = boosted = False
@@ -114,7 +115,7 @@ def test_fast_step_is_the_reference_statement_bit_for_bit(model: RobotModel) -> 
         tau_f, fast = ctrl.step(fast, meas, ref, DT)
         tau_s, slow = ctrl._step_reference(slow, meas, ref, DT)
         np.testing.assert_array_equal(tau_f, tau_s)
-        for name in ("e", "s", "k", "integral", "z"):
+        for name in ("e", "s", "k", "integral", "z", "dq_f"):
             np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
         clamped |= bool(np.any(np.abs(fast.z) == 0.5))
         boosted |= bool(np.any(fast.k == 50.0))
@@ -148,3 +149,34 @@ def test_default_bandwidth_follows_the_loops_delay(model: RobotModel) -> None:
     for bad in (0, 1.5, True, "2"):
         with pytest.raises(ParameterError, match="delay_periods"):
             make_controller("ismc_plus", model, 1e-3, {"delay_periods": bad})
+
+
+def test_velocity_filter_is_a_first_order_low_pass_started_at_the_first_sample(model: RobotModel) -> None:
+    fc = np.array([40.0, 0.0, 80.0])
+    ctrl = make_controller("ismc_plus", model, DT, {"velocity_filter_hz": fc.tolist()})
+    assert params_dict(ctrl)["velocity_filter_hz"] == fc.tolist()
+    q, ref = np.zeros(3), Reference(np.zeros(3), np.zeros(3), np.zeros(3))
+    _, state = ctrl.step(ctrl.initial_state(), Measurement(q, np.array([1.0, 1.0, 1.0])), ref, DT)
+    np.testing.assert_array_equal(state.dq_f, [1.0, 1.0, 1.0])  # the first sample itself, no start-up lag
+    _, state = ctrl.step(state, Measurement(q, np.zeros(3)), ref, DT)
+    alpha = 1.0 - np.exp(-2.0 * np.pi * fc * DT)
+    np.testing.assert_allclose(state.dq_f, [1.0 - alpha[0], 0.0, 1.0 - alpha[2]], rtol=1e-12)  # joint 2: off
+    _, later = ctrl.step(state, Measurement(q, np.zeros(3)), ref, 3 * DT)  # a skipped slot: dt of three periods
+    np.testing.assert_allclose(later.dq_f[0], state.dq_f[0] * np.exp(-2.0 * np.pi * 40.0 * 3 * DT), rtol=1e-12)
+    off = make_controller("ismc_plus", model, DT)
+    assert params_dict(off)["velocity_filter_hz"] == [0.0] * 3
+    assert off.step(off.initial_state(), Measurement(q, np.ones(3)), ref, DT)[1].dq_f.size == 0
+    with pytest.raises(ParameterError, match="velocity_filter_hz must be >= 0"):
+        ISMCPlusParams(velocity_filter_hz=-1.0)
+
+
+def test_velocity_filter_cuts_the_chatter_of_a_coarse_velocity():
+    """MIT-like resolution (12-bit velocity, 16-bit position, 12-bit torque at the joint of an
+    AK80-9 behind 4:1) and the overlapped schedule's two periods of delay: 40 Hz on q̇ cuts the
+    torque's total variation by a third or more and keeps the tracking error."""
+    opts = SimOptions(duration_s=3.0, delay_periods=2, q_quantum=9.54e-5, dq_quantum=0.0061, tau_quantum=0.0352,
+                      integrator="ab4")
+    raw = run_sim("arm3dof", "ismc_plus", {}, opts).metrics
+    filtered = run_sim("arm3dof", "ismc_plus", {"velocity_filter_hz": 40.0}, opts).metrics
+    assert sum(filtered["tv_per_s"]) < 0.67 * sum(raw["tv_per_s"]), (raw["tv_per_s"], filtered["tv_per_s"])
+    assert max(filtered["rms_err_ss"]) < 1.3 * max(raw["rms_err_ss"]) < 0.01

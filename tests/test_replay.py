@@ -227,6 +227,24 @@ def test_changed_controller_parameters_are_a_divergence(cia402_run: Path, tmp_pa
     assert result.first_divergence.recorded == {"switching": "sgn"}
 
 
+def test_a_recording_from_before_a_parameter_existed_still_replays(cia402_run: Path, tmp_path: Path) -> None:
+    """velocity_filter_hz came later (controller.registry.ADDED_PARAMETERS): a run recorded
+    without it ran unfiltered and replays identical; recorded with it on, the filter counts."""
+    def edit_params(change: Callable[[dict], dict]) -> Callable[[str, dict], dict]:
+        def edit(name: str, d: dict) -> dict:
+            return d if name != "hil.run" else d | {"params": json.dumps(change(json.loads(d["params"])))}
+        return edit
+
+    assert "velocity_filter_hz" in json.loads(read_recording(cia402_run).metadata["hil.run"]["params"])
+    older = tmp_path / "older.mcap"
+    rewrite(cia402_run, older, metadata=edit_params(lambda p: {k: v for k, v in p.items() if k != "velocity_filter_hz"}))
+    assert replay(older).identical
+    filtered = tmp_path / "filtered.mcap"
+    rewrite(cia402_run, filtered, metadata=edit_params(lambda p: p | {"velocity_filter_hz": [40.0] * 3}))
+    first = replay(filtered).first_divergence
+    assert first is not None and first.field in ("tau_ctrl", "tau_cmd") and first.cycle == 1  # the 1st sample is unfiltered
+
+
 def test_an_unreadable_recording_is_one_clear_error(tmp_path: Path) -> None:
     bad = tmp_path / "garbage.mcap"
     bad.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 4)
