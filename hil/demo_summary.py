@@ -1,5 +1,6 @@
 """What `hil demo` reports: per-joint metrics and loop, bus, recording and telemetry numbers,
-read back from the run's recording (every part of it) and the children's own summaries."""
+read back from the run's recording (every part of it, window by window: hil.report_read, so a
+long demo is never held whole) and the children's own summaries."""
 from __future__ import annotations
 
 import json
@@ -16,9 +17,9 @@ if TYPE_CHECKING:
 
 def killed_summary(cfg: HilConfig, out: Path) -> dict[str, Any]:
     """What can be said of a controller killed -9: its recording, read up to the last chunk."""
-    from hil.readback import read_run
+    from hil.report_read import read_for_report
 
-    rec = read_run(str(out / "run.mcap"))  # every part, the last one up to its last chunk
+    rec, _, _ = read_for_report(out / "run.mcap", None, 1.0)  # every part, the last one up to its last chunk
     c = rec.cycles
     late_us = c["late_ns"] / 1000.0 if c.size else np.zeros(1)
     return {
@@ -28,8 +29,8 @@ def killed_summary(cfg: HilConfig, out: Path) -> dict[str, Any]:
                  "late_us_max": float(late_us.max()), "missed": int(c["overrun"].sum()) if c.size else 0,
                  "compute_us_p50": float(np.percentile(c["compute_ns"], 50) / 1000.0) if c.size else 0.0,
                  "missing_frames": int(c["missing"].sum()) if c.size else 0},
-        "bus": {"load": float("nan"), "frames_tx": int(np.count_nonzero(rec.frames["tx"] == 1)),
-                "frames_rx": int(np.count_nonzero(rec.frames["tx"] == 0))},
+        "bus": {"load": float("nan"), "frames_tx": sum(b["frames_tx"] for b in rec.load["buses"].values()),
+                "frames_rx": sum(b["frames_rx"] for b in rec.load["buses"].values())},
         "recording": str(out / "run.mcap"), "recording_complete": rec.complete,
         "telemetry": None,
     }
@@ -38,7 +39,7 @@ def killed_summary(cfg: HilConfig, out: Path) -> dict[str, Any]:
 def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str, Any]) -> dict[str, Any]:
     """The --json object: per-joint metrics from the recording, loop, bus, recording, telemetry."""
     from controller.metrics import compute_metrics
-    from hil.readback import read_run
+    from hil.report_read import read_for_report
 
     joints: list[dict[str, Any]] = []
     recording = summary.get("recording")
@@ -47,7 +48,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
     if opts.duration_s < steady_after + 0.5:
         steady_after = opts.duration_s / 2
     metrics: dict[str, Any] = {}
-    rec = read_run(recording) if recording and Path(recording).exists() else None
+    rec = read_for_report(recording, None, 1.0)[0] if recording and Path(recording).exists() else None
     if rec is not None and rec.cycles.size >= 2:
         c = rec.cycles
         metrics = compute_metrics(c["t"], c["e"], c["tau_cmd"], c["k"], steady_after_s=steady_after)
@@ -80,8 +81,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
                 "hub_load": hub_loads or None, "counters": bus.get("counters"),
                 "injected": hub_faults or None},
         "recording": recording,
-        "recording_parts": json.loads(rec.metadata["hil.recording.parts"]["paths"])
-        if rec is not None and "hil.recording.parts" in rec.metadata else [recording] if rec is not None else [],
+        "recording_parts": rec.parts if rec is not None else [],
         "recording_cycles": int(rec.cycles.size) if rec is not None else 0,
         "telemetry": summary.get("telemetry"),
         "stop_reason": summary.get("stop_reason"),
