@@ -169,6 +169,17 @@ def lockstep_plant(period_s: float = 1e-3) -> Iterator[tuple[can.BusABC, Cia402D
     group = Cia402DeviceGroup(tx, joints)
     emulator = Emulator(plant, [EmulatedBus(bus=device, group=group, indices=(0, 1, 2), silencer=tx)],
                         clock="lockstep", period_s=period_s)
+    try:
+        with serving(emulator):
+            yield host, group, joints
+    finally:
+        next(pair, None)  # shuts both ends down
+
+
+@contextlib.contextmanager
+def serving(emulator) -> Iterator[list[BaseException]]:  # noqa: ANN001 - a virtual_bus.emulator.Emulator
+    """Run ``emulator.run()`` in a thread; at exit stop, join and close it, and fail on anything
+    it raised (the yielded list holds it as soon as it happens)."""
     errors: list[BaseException] = []
 
     def serve() -> None:
@@ -180,10 +191,9 @@ def lockstep_plant(period_s: float = 1e-3) -> Iterator[tuple[can.BusABC, Cia402D
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
     try:
-        yield host, group, joints
+        yield errors
     finally:
         emulator.stop()
         thread.join(timeout=5)
         emulator.close()
-        next(pair, None)  # shuts both ends down
     assert not thread.is_alive() and not errors, errors
