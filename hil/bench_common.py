@@ -82,8 +82,10 @@ def config_variant(src: str | Path, dest_dir: str | Path, *, name: str, rate_hz:
         tel["zenoh_config"] = str((base / tel["zenoh_config"]).resolve())
     if rate_hz is not None:
         data.setdefault("controller", {})["rate_hz"] = float(rate_hz)
-    if controller is not None:  # the scenario's gains belong to its own controller: start from defaults
-        data.setdefault("controller", {})["name"] = controller
+    if controller is not None:  # the scenario's and the config's gains belong to their own controller:
+        section = data.setdefault("controller", {})  # start from the defaults of this one
+        section["name"] = controller
+        section.pop("params", None)
     if io_schedule is not None:
         data.setdefault("controller", {})["io_schedule"] = io_schedule
     if telemetry is not None:
