@@ -48,7 +48,7 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import Any
+from typing import Any, Literal
 
 from virtual_bus import timing as _timing
 from virtual_bus import wire
@@ -113,7 +113,7 @@ class Hub(HubSockets, HubControl):
         self._rlist_dirty = True
         self._times = FrameTimes(fd=self.fd, bitrate=bitrate, data_bitrate=data_bitrate,
                                  worst=stuffing == "worst")
-        self._kinds: dict[int, FrameInfo | bool] = {}
+        self._kinds: dict[int, FrameInfo | Literal[False]] = {}
         self._out = bytearray(wire.RX_CANFD_SIZE)
         self._out_view = memoryview(self._out)
         self._out_classic = self._out_view[:wire.RX_CAN_SIZE]

@@ -17,11 +17,42 @@ from virtual_bus.hub_sockets import SEND_FLAGS
 from virtual_bus.hub_wire import parse_filters
 
 if TYPE_CHECKING:
+    from collections import deque
+
+    from virtual_bus.faults import FaultConfig, FaultInjector
     from virtual_bus.hub_sockets import Client
 
 
 class HubControl:
     """Hub's control messages (see the protocol in virtual_bus.hub) and its stats snapshot."""
+
+    # the Hub's state (set in Hub.__init__) that this mixin reads and writes
+    socket_path: str
+    bitrate: int
+    data_bitrate: int | None
+    fd: bool
+    timing: str
+    stuffing: str
+    faults: FaultConfig
+    window_s: float
+    frames: int
+    bits: int
+    error_frames: int
+    malformed: int
+    busy_s: float
+    drops: dict[str, int]
+    retransmissions: int
+    bus_off: bool
+    _realtime: bool
+    _inj: FaultInjector | None
+    _all: list[Client]
+    _t0: float
+    _epoch: float
+    _free_at: float
+    _busy_log: deque[tuple[float, float]]
+
+    if TYPE_CHECKING:  # the Hub's, which this mixin calls
+        def _now(self) -> float: ...
 
     # --- control ----------------------------------------------------------------------------
     def _control(self, c: Client, data: bytes) -> None:

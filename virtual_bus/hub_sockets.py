@@ -19,6 +19,7 @@ from virtual_bus import wire
 from virtual_bus.errors import HubError
 
 if TYPE_CHECKING:
+    from virtual_bus.faults import FaultConfig, FaultInjector
     from virtual_bus.hub_wire import Pending
 
 SO_TIMESTAMPNS = 35
@@ -72,6 +73,43 @@ def _set_timer_slack_1ns() -> None:
 
 class HubSockets:
     """Hub's I/O: bind/serve/stop, accept and forget clients, read their frames, deliver."""
+
+    # the Hub's state (set in Hub.__init__) that this mixin reads and writes
+    socket_path: str
+    faults: FaultConfig
+    tx_fifo_len: int
+    rx_buffer_bytes: int | None
+    drops: dict[str, int]
+    _realtime: bool
+    _inj: FaultInjector | None
+    _listener: socket.socket | None
+    _listener_fd: int
+    _wake_r: socket.socket
+    _wake_w: socket.socket
+    _stop: bool
+    _thread: threading.Thread | None
+    _error: BaseException | None
+    _clients: list[Client]
+    _all: list[Client]
+    _by_fd: dict[int, Client]
+    _senders: list[Client]
+    _next_cid: int
+    _rlist_dirty: bool
+    _out: bytearray
+    _out_classic: memoryview
+    _out_fd: memoryview
+    _t0: float
+    _epoch_ns: int
+    _epoch: float
+    _free_at: float
+    _babble_due: float
+    _busoff_at: float
+
+    if TYPE_CHECKING:  # the Hub's and HubControl's, which this mixin calls
+        def _loop(self) -> None: ...
+        def _wall(self) -> float: ...
+        def _queue_frame(self, c: Client, data: bytes, arrival: float) -> None: ...
+        def _control(self, c: Client, data: bytes) -> None: ...
 
     # --- lifecycle --------------------------------------------------------------------------
     def open(self) -> None:

@@ -5,7 +5,7 @@ Pure (bytes and numbers in, numbers out), so virtual_bus.hub only adds the clock
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from virtual_bus import timing as _timing
 from virtual_bus import wire
@@ -32,7 +32,7 @@ class FrameTimes:
         self.fd, self.bitrate, self.data_bitrate, self.worst = fd, bitrate, data_bitrate, worst
         self._cache: dict[tuple[bool, bool, int, bool], tuple[int, float]] = {}
 
-    def classify(self, data: bytes) -> FrameInfo | bool:
+    def classify(self, data: bytes) -> FrameInfo | Literal[False]:
         """(arbitration key, bits, duration, id, extended) of a client's frame; False if the hub
         refuses it (malformed, an error frame, FD on a classic hub)."""
         try:
