@@ -64,7 +64,9 @@ def test_consumer_watches_a_drive_from_its_first_heartbeat_and_reports_each_sile
     consumer = HeartbeatConsumer(3, 250)  # times in binary fractions: exact boundaries
     consumer.heard(0, 0.0)
     consumer.heard(1, 0.0)
+    consumer.heard(2, 0.0)
     assert consumer.overdue(1.0) == []  # not watched before start
+    consumer.heard(2, 1000.0)  # drive 2 beats on through the checks below
     consumer.watch(0.0)
     consumer.heard(1, 0.125)
     assert consumer.overdue(0.25) == []
@@ -73,10 +75,21 @@ def test_consumer_watches_a_drive_from_its_first_heartbeat_and_reports_each_sile
     assert consumer.overdue(0.4375) == [(1, 0.3125)]
     consumer.heard(0, 0.5)  # beating again: watched again
     assert consumer.overdue(0.75) == [] and consumer.overdue(0.8125) == [(0, 0.3125)]
-    # drive 2 never beat: its state is unknown, it is not timed out (CiA 301) until its first heartbeat
     assert all(i != 2 for i, _ in consumer.overdue(1000.0))
-    consumer.heard(2, 1000.0)
     assert consumer.overdue(1000.25) == [] and consumer.overdue(1000.5) == [(2, 0.5)]
+
+
+def test_a_drive_that_never_beats_is_timed_out_from_the_start() -> None:
+    """The host wrote its producer time itself: no heartbeat at all after start is a fault, not
+    a drive nobody watches (CiA 301 alone would wait for a first heartbeat forever)."""
+    consumer = HeartbeatConsumer(2, 250)
+    consumer.heard(0, 0.0)
+    consumer.watch(2.0)
+    consumer.heard(0, 2.125)
+    assert consumer.overdue(2.25) == []
+    assert consumer.overdue(2.3125) == [(1, 0.3125)]  # silent since the start at 2.0
+    consumer.heard(1, 2.5)  # a late first beat: monitored on like any other
+    assert consumer.overdue(2.75) == [(0, 0.625)] and consumer.overdue(2.8125) == [(1, 0.3125)]
 
 
 def test_lockstep_first_cycle_forgives_the_silence_before_it() -> None:

@@ -97,10 +97,11 @@ class HeartbeatConsumer:
     """When each drive's heartbeat was last heard, and whose silence is overdue (each reported once
     until it is heard again). Times come from the caller's clock; 0 ms = off.
 
-    CiA 301 (0x1016): monitoring of a producer starts at its first heartbeat; before it, its state
-    is unknown. That also keeps an emulated drive, which starts producing at its next timer poll
-    (up to virtual_bus.cia402_drive_model.POLL_IDLE_S after 0x1017 is written), from being timed
-    out before it ever beat.
+    CiA 301 (0x1016) starts monitoring a producer at its first heartbeat. The host goes one step
+    further once the drives are started (:meth:`watch`): it wrote their producer time (0x1017)
+    itself, so a drive that has not beaten by then is monitored from that moment too, and one that
+    never beats is a fault after the timeout instead of a drive nobody watches. (Emulated drives
+    start producing within virtual_bus.cia402_drive_model.POLL_IDLE_S of the write.)
     """
 
     def __init__(self, n_drives: int, timeout_ms: int) -> None:
@@ -119,9 +120,9 @@ class HeartbeatConsumer:
         self._heard[i] = now
 
     def watch(self, now: float, *, forgive_before: bool = False) -> None:
-        """Check from `now` on; forgive_before: a silence counts from `now` at the earliest."""
-        if forgive_before:
-            self._heard = [None if t is None else max(t, now) for t in self._heard]
+        """Check from `now` on, a drive not heard yet as if it had just beaten; forgive_before: a
+        silence counts from `now` at the earliest."""
+        self._heard = [now if t is None else max(t, now) if forgive_before else t for t in self._heard]
         self._watching = True
         self._check_at = now
 
