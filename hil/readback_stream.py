@@ -194,6 +194,9 @@ class RunStream:
         self.complete = True
         self.errors: list[str] = []
         self.parts: list[str] = []
+        # read but not yet released: cycles sorted by seq, frames by cycle; events read since the last window
+        self._held: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0, dtype=FRAME_DTYPE))
+        self._events: list[np.ndarray] = []
 
     @property
     def error(self) -> str:
@@ -232,8 +235,9 @@ class RunStream:
                 raise RecordingError(f"{part.path}: joints or buses differ from {self.path}: not a part of the same run")
 
     def _part_windows(self, part: PartReader) -> Iterator[Window]:
+        """The part's windows but its last (its remainder is released by :meth:`windows`)."""
         self._held = (np.zeros(0, dtype=part.decoder.cycle_dtype), np.zeros(0, dtype=FRAME_DTYPE))
-        self._events: list[np.ndarray] = []
+        self._events = []
         while part.pump(self.pump_messages):
             self._take(part)
             cycles = self._held[0]
