@@ -35,6 +35,16 @@ class BusConfig:
     #: CiA 402: how long an enabled drive's heartbeat (0x1017) may be silent before the host faults
     #: it; None = 3 x the drives' heartbeat period, 0 = off (drivers/cia402/heartbeat.py)
     heartbeat_timeout_ms: int | None = None
+    #: CiA 402: the heartbeat period [ms] the host writes to every drive's 0x1017 and beats at
+    #: itself; None = drivers.cia402.heartbeat.DEFAULT_HEARTBEAT_MS (100)
+    heartbeat_ms: int | None = None
+
+    @property
+    def heartbeat_period_ms(self) -> int:
+        """The CiA 402 heartbeat period in use (the default when the file does not say)."""
+        from drivers.cia402.heartbeat import DEFAULT_HEARTBEAT_MS
+
+        return self.heartbeat_ms or DEFAULT_HEARTBEAT_MS
 
 
 @dataclass(frozen=True)
@@ -180,9 +190,16 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
         if len(protocols) > 1:
             raise root.error(f"joint[{i}].protocol", f"bus {j.bus} mixes protocols {sorted(protocols)}: use one protocol per bus")
     for i, b in enumerate(buses):
-        if b.heartbeat_timeout_ms is not None and any(j.protocol != "cia402" for j in joints if j.bus == b.name):
-            raise root.error(f"bus[{i}].heartbeat_timeout_ms", f"bus {b.name} has no CiA 402 drives: MIT motors send "
-                             "no heartbeat to time out (remove the key)")
+        mit = any(j.protocol != "cia402" for j in joints if j.bus == b.name)
+        for key in ("heartbeat_timeout_ms", "heartbeat_ms"):
+            if getattr(b, key) is not None and mit:
+                raise root.error(f"bus[{i}].{key}", f"bus {b.name} has no CiA 402 drives: MIT motors have no "
+                                 "heartbeat (remove the key)")
+        for j in joints:
+            if j.bus == b.name and j.heartbeat_consumer_ms and j.heartbeat_consumer_ms <= b.heartbeat_period_ms:
+                raise root.error(f"joint[{joints.index(j)}].heartbeat_consumer_ms",
+                                 f"must exceed bus {b.name}'s heartbeat period {b.heartbeat_period_ms} ms (the host "
+                                 f"beats at that period), got {j.heartbeat_consumer_ms}")
 
     ctrl_t = root.table("controller")
     name = ctrl_t.string("name", scenario.controller)
@@ -248,13 +265,17 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
 def _bus(t: Table) -> BusConfig:
     from drivers.cia402.heartbeat import DEFAULT_HEARTBEAT_MS, default_heartbeat_timeout_ms
 
+    heartbeat_ms = None  # unset: DEFAULT_HEARTBEAT_MS
+    if t.raw("heartbeat_ms", None) is not None:
+        heartbeat_ms = t.integer("heartbeat_ms", lo=10, hi=65535)
+    period = heartbeat_ms or DEFAULT_HEARTBEAT_MS
     heartbeat_timeout_ms = None  # unset: the default, which depends on the drives' heartbeat period
     if t.raw("heartbeat_timeout_ms", None) is not None:
         heartbeat_timeout_ms = t.integer("heartbeat_timeout_ms", lo=0, hi=65535)
-        if 0 < heartbeat_timeout_ms <= DEFAULT_HEARTBEAT_MS:
+        if 0 < heartbeat_timeout_ms <= period:
             raise t.error("heartbeat_timeout_ms", f"must be 0 (off) or more than the drives' heartbeat period "
-                          f"{DEFAULT_HEARTBEAT_MS} ms (0x1017), got {heartbeat_timeout_ms}; unset it for the default "
-                          f"{default_heartbeat_timeout_ms(DEFAULT_HEARTBEAT_MS)} ms")
+                          f"{period} ms (0x1017), got {heartbeat_timeout_ms}; unset it for the default "
+                          f"{default_heartbeat_timeout_ms(period)} ms")
     cfg = BusConfig(
         name=t.string("name"),
         interface=t.string("interface", "hilbus"),
@@ -264,6 +285,7 @@ def _bus(t: Table) -> BusConfig:
         data_bitrate=t.integer("data_bitrate", 5_000_000, lo=1_000_000, hi=8_000_000),
         options=t.table("options").data,
         heartbeat_timeout_ms=heartbeat_timeout_ms,
+        heartbeat_ms=heartbeat_ms,
     )
     t.finish()
     return cfg

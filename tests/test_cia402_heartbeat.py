@@ -314,3 +314,64 @@ def test_bus_refuses_a_timeout_that_fires_between_heartbeats(buses) -> None:
         Cia402Bus(host, make_joints((1,)), name="can3", heartbeat_timeout_ms=100)
     with pytest.raises(ConfigurationError, match=r"bus can3: heartbeat_timeout_ms must be .* >= 0"):
         Cia402Bus(host, make_joints((1,)), name="can3", heartbeat_timeout_ms=-5)
+
+
+def test_heartbeat_period_comes_from_the_config_and_sets_the_default_timeout(tmp_path: Path) -> None:
+    from hil.buses import group_joints, host_cyclic_bus
+
+    cfg = load_config(_config(tmp_path, "heartbeat_ms = 50"))
+    assert cfg.buses[0].heartbeat_period_ms == 50
+    with can.Bus(interface="virtual", channel=f"hb-{tmp_path.name}") as raw:
+        assert host_cyclic_bus(group_joints(cfg)[0], raw, None).heartbeat_timeout_ms == 150  # 3 x 50 ms
+    assert load_config(CONFIGS / "arm3dof.toml").buses[0].heartbeat_period_ms == 100
+
+
+@pytest.mark.parametrize("bus_lines,field,words", [
+    ("heartbeat_ms = 5", "bus[0].heartbeat_ms", ">= 10"),
+    ("heartbeat_ms = 250\nheartbeat_timeout_ms = 200", "bus[0].heartbeat_timeout_ms",
+     "more than the drives' heartbeat period 250 ms"),
+])
+def test_bad_heartbeat_period_is_a_config_error_naming_the_key(tmp_path: Path, bus_lines: str, field: str,
+                                                               words: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_config(_config(tmp_path, bus_lines))
+    assert info.value.field == field and words in info.value.problem, str(info.value)
+
+
+def test_a_drive_watching_the_host_slower_than_it_beats_is_a_config_error(tmp_path: Path) -> None:
+    text = _config(tmp_path, "heartbeat_ms = 400").read_text()
+    assert "heartbeat_consumer_ms = 0 " in text  # joint1's line: make it watch the host every 300 ms
+    (tmp_path / "robot.toml").write_text(text.replace("heartbeat_consumer_ms = 0 ", "heartbeat_consumer_ms = 300 ", 1))
+    with pytest.raises(ConfigError, match=r"joint\[0\]\.heartbeat_consumer_ms: must exceed bus can0's heartbeat "
+                                          r"period 400 ms"):
+        load_config(tmp_path / "robot.toml")
+
+
+def test_heartbeat_period_on_an_mit_bus_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"bus\[0\]\.heartbeat_ms: .*no CiA 402 drives"):
+        load_config(_config(tmp_path, "heartbeat_ms = 50", base="arm3dof_mit.toml"))
+
+
+def test_the_drives_beat_at_the_configured_period(tmp_path: Path) -> None:
+    """End to end (lockstep demo: hub, plant, controller processes): 0x1017 = heartbeat_ms."""
+    import json
+    import subprocess
+    import sys
+
+    from hil.readback import read_recording
+    from tests.conftest import REPO
+
+    beats = {}
+    for period in (100, 50):
+        out = tmp_path / f"run{period}"
+        config = _config(tmp_path, f"heartbeat_ms = {period}")
+        summary = tmp_path / f"demo{period}.json"
+        proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--config", str(config), "--clock", "lockstep",
+                               "--duration", "2", "--out", str(out), "--json", str(summary),
+                               "--zenoh-listen", "tcp/127.0.0.1:0"], cwd=REPO, capture_output=True, text=True,
+                              timeout=300)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        frames = read_recording(json.loads(summary.read_text())["recording"]).frames
+        rx = frames[(frames["tx"] == 0) & (frames["cycle"] > 0)]  # the loop's 2 s of plant time
+        beats[period] = int(np.count_nonzero(rx["can_id"] == 0x701))
+    assert 18 <= beats[100] <= 21 and 38 <= beats[50] <= 41, beats
