@@ -81,8 +81,16 @@ def test_mit_lockstep_demo_tracks(tmp_path: Path, config: str) -> None:
 
 def test_mit_realtime_late_replies_cost_held_cycles_not_delay(tmp_path: Path) -> None:
     """Realtime at 1 kHz; the hub holds the wire for 4 ms before ~0.3 % of the frames, so
-    replies come after their cycle's deadline, again and again."""
-    path = CONFIGS / "arm3dof_mit.toml"
+    replies come after their cycle's deadline, again and again.
+
+    The feedback-lost stop is pushed out to 200 cycles: a 20 ms stall of this shared machine
+    (they come about once a second under load) ended 1 run in 8 on FEEDBACK_LOST, which is the
+    supervisor doing its job, not what this test is about."""
+    text = (CONFIGS / "arm3dof_mit.toml").read_text()
+    assert "missing_frame_limit = 20" in text
+    text = text.replace("missing_frame_limit = 20", "missing_frame_limit = 200", 1)
+    path = tmp_path / "mit.toml"
+    path.write_text(text.replace('scenario = "scenarios/', f'scenario = "{CONFIGS}/scenarios/', 1))
     result = demo(tmp_path, path, 3.0, "--fault", "delay:0.003,0.004", "--fault", "seed:7", clock="realtime")
     assert result["bus"]["injected"]["can0"]["delay_spikes"] > 0, result["bus"]["injected"]
     assert result["loop"]["missing_frames"] > 0  # the spikes did make replies late
