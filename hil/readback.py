@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hil.errors import RecordingError
-from hil.readback_decode import EVENT_DTYPE
+from hil.readback_decode import EVENT_DTYPE, seq_gaps
 from hil.readback_stream import PartReader
 
 __all__ = ["EVENT_DTYPE", "Recording", "read_recording", "read_run"]
@@ -55,9 +55,7 @@ class Recording:
 
     def gaps(self) -> list[tuple[int, int]]:
         """(first missing seq, count) for each hole in the cycle sequence."""
-        seq = self.cycles["seq"].astype(np.int64)
-        jumps = np.flatnonzero(np.diff(seq) != 1)
-        return [(int(seq[i] + 1), int(seq[i + 1] - seq[i] - 1)) for i in jumps]
+        return seq_gaps(self.cycles["seq"])
 
 
 def read_recording(path: str | os.PathLike[str]) -> Recording:

@@ -57,6 +57,13 @@ class RowBlocks:
         return np.concatenate([*self._full, self._block[: self._used]])
 
 
+def seq_gaps(seq: np.ndarray) -> list[tuple[int, int]]:
+    """(first missing seq, count) for each hole in a sorted cycle sequence."""
+    seq = seq.astype(np.int64)
+    jumps = np.flatnonzero(np.diff(seq) != 1)
+    return [(int(seq[i] + 1), int(seq[i + 1] - seq[i] - 1)) for i in jumps]
+
+
 def _nan(values: list) -> list:
     """JSON null (how NaN is written) -> NaN."""
     return [np.nan if v is None else v for v in values]

@@ -12,6 +12,7 @@ import numpy as np
 from numpy.lib.recfunctions import repack_fields
 
 from hil.errors import HilError
+from hil.readback_decode import seq_gaps
 from hil.readback_stream import RunStream
 from hil.report_bus import BusLoad
 
@@ -42,9 +43,7 @@ class ReportRun:
 
     def gaps(self) -> list[tuple[int, int]]:
         """(first missing seq, count) for each hole in the cycle sequence."""
-        seq = self.cycles["seq"].astype(np.int64)
-        jumps = np.flatnonzero(np.diff(seq) != 1)
-        return [(int(seq[i] + 1), int(seq[i + 1] - seq[i] - 1)) for i in jumps]
+        return seq_gaps(self.cycles["seq"])
 
 
 def read_for_report(recording: str | os.PathLike[str], bitrate: float | None, bin_s: float) -> tuple[ReportRun, Any, str]:
