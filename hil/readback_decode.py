@@ -43,7 +43,8 @@ class RowBlocks:
         return len(self._full) * self._block_rows + self._used
 
     def slot(self) -> tuple[np.ndarray, int]:
-        """The block and index of the next row (zeroed), counted as used."""
+        """The block and index of the next row, counted as used: zeroed, or after :meth:`clear`
+        holding an old row that the caller overwrites whole."""
         if self._used == self._block_rows:
             self._full.append(self._block)
             self._block = np.zeros(self._block_rows, dtype=self.dtype)
@@ -55,6 +56,11 @@ class RowBlocks:
     def array(self) -> np.ndarray:
         """Every row so far, in order, as one array."""
         return np.concatenate([*self._full, self._block[: self._used]])
+
+    def clear(self) -> None:
+        """Forget the rows, keeping the current block for the next ones (no new allocation)."""
+        self._full = []
+        self._used = 0
 
 
 def seq_gaps(seq: np.ndarray) -> list[tuple[int, int]]:
@@ -206,5 +212,7 @@ class RecordDecoder:
         """The complete cycles (in completion order), frames and events decoded since the last
         drain, handed over and forgotten (cycles in flight stay); for reading in windows."""
         cycles, frames, events = self._cycles.array(), self._frames.array(), self.events()
-        self._cycles, self._frames, self._events = RowBlocks(self.cycle_dtype), RowBlocks(FRAME_DTYPE), []
+        self._cycles.clear()
+        self._frames.clear()
+        self._events = []
         return cycles, frames, events

@@ -15,6 +15,7 @@ released only once the file holds cycles ``margin_cycles`` beyond it, or at its 
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 import zlib
@@ -194,9 +195,11 @@ class RunStream:
         self.complete = True
         self.errors: list[str] = []
         self.parts: list[str] = []
-        # read but not yet released: cycles sorted by seq, frames by cycle; events read since the last window
-        self._held: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0, dtype=FRAME_DTYPE))
+        # read but not yet released, in file order, and the lowest and highest seq among them
+        self._cycle_chunks: list[np.ndarray] = []
+        self._frame_chunks: list[np.ndarray] = []
         self._events: list[np.ndarray] = []
+        self._seq_span: tuple[float, float] = (math.inf, -math.inf)
 
     @property
     def error(self) -> str:
@@ -236,40 +239,54 @@ class RunStream:
 
     def _part_windows(self, part: PartReader) -> Iterator[Window]:
         """The part's windows but its last (its remainder is released by :meth:`windows`)."""
-        self._held = (np.zeros(0, dtype=part.decoder.cycle_dtype), np.zeros(0, dtype=FRAME_DTYPE))
-        self._events = []
+        self._cycle_chunks, self._frame_chunks, self._events = [], [], []
+        self._seq_span = (math.inf, -math.inf)
         while part.pump(self.pump_messages):
             self._take(part)
-            cycles = self._held[0]
-            if len(cycles) and int(cycles["seq"][-1]) - int(cycles["seq"][0]) > 2 * self.margin_cycles:
-                yield self._release(part, int(cycles["seq"][-1]) - self.margin_cycles, last=False)
+            lo, hi = self._seq_span
+            if hi - lo > 2 * self.margin_cycles:
+                yield self._release(part, int(hi) - self.margin_cycles, last=False)
 
     def _take(self, part: PartReader) -> None:
-        """Move what the decoder has into the held arrays (cycles sorted by seq, frames by cycle)."""
+        """Keep what the decoder has, as it came (merged and sorted only at a release)."""
         cycles, frames, events = part.decoder.drain()
-        held_cycles, held_frames = self._held
         if len(cycles):
-            held_cycles = _sorted(np.concatenate([held_cycles, cycles]), "seq")
+            seq = cycles["seq"]
+            self._cycle_chunks.append(cycles)
+            lo, hi = self._seq_span
+            self._seq_span = (min(lo, int(seq.min())), max(hi, int(seq.max())))
         if len(frames):
-            held_frames = _sorted(np.concatenate([held_frames, frames]), "cycle")
-        self._held = (held_cycles, held_frames)
+            self._frame_chunks.append(frames)
         if len(events):
             self._events.append(events)
 
     def _release(self, part: PartReader, below: int | None, *, last: bool) -> Window:
-        """The held cycles with seq < below (None: all) and their frames, and the new events."""
+        """The held cycles with seq < below (None: all) and their frames, and the new events.
+
+        The chunks are in file order, so a stable sort of them all keeps file order within a
+        cycle; what stays held is one chunk again."""
         if below is None:
             self._take(part)
-        cycles, frames = self._held
+        cycles = _sorted(_joined(self._cycle_chunks, part.decoder.cycle_dtype), "seq")
+        frames = _sorted(_joined(self._frame_chunks, FRAME_DTYPE), "cycle")
         if below is None:
             n_cycles, n_frames = len(cycles), len(frames)
         else:
             n_cycles = int(np.searchsorted(cycles["seq"], below))
             n_frames = int(np.searchsorted(frames["cycle"], below))
-        self._held = (cycles[n_cycles:], frames[n_frames:])
+        kept = cycles[n_cycles:].copy()  # a copy: the released rows' memory goes with the window
+        self._cycle_chunks = [kept] if len(kept) else []
+        self._frame_chunks = [frames[n_frames:].copy()] if n_frames < len(frames) else []
+        self._seq_span = (int(kept["seq"][0]), int(kept["seq"][-1])) if len(kept) else (math.inf, -math.inf)
         events = np.concatenate(self._events) if self._events else np.zeros(0, dtype=EVENT_DTYPE)
         self._events = []
         return Window(cycles=cycles[:n_cycles], frames=frames[:n_frames], events=events, last=last)
+
+
+def _joined(chunks: list[np.ndarray], dtype: np.dtype) -> np.ndarray:
+    if not chunks:
+        return np.zeros(0, dtype=dtype)
+    return chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
 
 
 def _sorted(rows: np.ndarray, key: str) -> np.ndarray:
