@@ -195,9 +195,9 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
             if getattr(b, key) is not None and mit:
                 raise root.error(f"bus[{i}].{key}", f"bus {b.name} has no CiA 402 drives: MIT motors have no "
                                  "heartbeat (remove the key)")
-        for j in joints:
+        for n, j in enumerate(joints):
             if j.bus == b.name and j.heartbeat_consumer_ms and j.heartbeat_consumer_ms <= b.heartbeat_period_ms:
-                raise root.error(f"joint[{joints.index(j)}].heartbeat_consumer_ms",
+                raise root.error(f"joint[{n}].heartbeat_consumer_ms",
                                  f"must exceed bus {b.name}'s heartbeat period {b.heartbeat_period_ms} ms (the host "
                                  f"beats at that period), got {j.heartbeat_consumer_ms}")
 
