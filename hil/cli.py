@@ -107,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="inject a fault (repeatable): bus drop:P burst:P,N delay:P,S corrupt:P errors:P "
                         "babble:ID,HZ busoff:T; drive drive_fault:JOINT,T[,CODE] heartbeat_loss:JOINT,T; "
                         "controller nan:T joint_limit:JOINT,MAX saturate:JOINT,TAU; processes sigstop:T,S "
+                        "stall:T,S[,COUNT[,GAP]] "
                         "kill:T plant_crash:T")
     p.add_argument("--zenoh-listen", help="telemetry endpoint (default: the config's, or a free loopback port if busy)")
     p.add_argument("--candump", metavar="PATH", help="also write the bus traffic as .log (candump -L), .asc or .blf")

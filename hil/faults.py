@@ -7,6 +7,9 @@
                       joint_limit:JOINT,MAX        (the supervisor's upper position limit of JOINT)
                       saturate:JOINT,TAU           (the torque limit of JOINT, N·m)
 - processes:          sigstop:T,SECONDS            (the controller is frozen at loop time T for SECONDS)
+                      stall:T,SECONDS[,COUNT[,GAP]] (the whole HIL, hub, plant and controller, is frozen
+                                                   at once, as a host stall freezes a VM: COUNT times
+                                                   for SECONDS, GAP seconds apart, default 1 and 0.005)
                       kill:T                       (the controller is killed -9 at loop time T)
                       plant_crash:T                (the plant emulator is killed -9 at loop time T)
 
@@ -22,7 +25,7 @@ from hil.errors import HilError
 HUB_KINDS = ("drop", "burst", "delay", "corrupt", "errors", "error", "babble", "busoff", "seed")
 PLANT_KINDS = ("drive_fault", "heartbeat_loss")
 CONTROLLER_KINDS = ("nan", "joint_limit", "saturate")
-PROCESS_KINDS = ("sigstop", "kill", "plant_crash")
+PROCESS_KINDS = ("sigstop", "stall", "kill", "plant_crash")
 DEFAULT_EMCY_CODE = 0x5000  # device hardware
 
 
@@ -32,9 +35,11 @@ class FaultSpecError(HilError):
 
 @dataclass(frozen=True)
 class ProcessFault:
-    kind: str  # sigstop | kill | plant_crash
+    kind: str  # sigstop | stall | kill | plant_crash
     at_s: float
     duration_s: float = 0.0
+    count: int = 1  # stall: how many times
+    gap_s: float = 0.0  # stall: running time between two of them
 
 
 @dataclass(frozen=True)
@@ -113,6 +118,13 @@ def plan_faults(specs: Sequence[str], joint_names: Sequence[str]) -> FaultPlan:
         elif kind == "sigstop":
             parts = _args(spec, kind, args, ("T", "SECONDS"), 2)
             process.append(ProcessFault(kind, _number(spec, "T", parts[0]), _number(spec, "SECONDS", parts[1])))
+        elif kind == "stall":
+            parts = _args(spec, kind, args, ("T", "SECONDS", "COUNT", "GAP"), 2)
+            count = _number(spec, "COUNT", parts[2], lo=1) if len(parts) > 2 else 1
+            if count != int(count):
+                raise FaultSpecError(f"fault {spec!r}: COUNT must be a whole number, got {parts[2]}")
+            process.append(ProcessFault(kind, _number(spec, "T", parts[0]), _number(spec, "SECONDS", parts[1]),
+                                        int(count), _number(spec, "GAP", parts[3]) if len(parts) > 3 else 0.005))
         elif kind in ("kill", "plant_crash"):
             process.append(ProcessFault(kind, _number(spec, "T", _args(spec, kind, args, ("T",), 1)[0])))
         else:

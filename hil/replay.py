@@ -190,6 +190,9 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
     names = list(cfg.joint_names)
     hold = make_stale_hold(cfg, controller)  # the command while feedback is missing, as the loop's
     prev_slot = -1  # slot of the controller's last step
+    row_slot = -1  # slot of the previous recorded cycle
+    # a loop from before the rule stepped on the feedback read right after a stall
+    hold_after_stall = meta.get("hold_after_stall") == "1"
     prev_seq: int | None = None
     startup_before = 0
     last_frame_cycle = -1
@@ -260,7 +263,9 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
             diverged = _compare(result, k, names, "q", row["q"], q) | _compare(result, k, names, "dq", row["dq"], dq)
             ref = Reference(q=np.array(row["q_d"]), dq=np.array(row["dq_d"]), ddq=np.array(row["ddq_d"]))
             reason = supervisor.check_feedback(q, dq, int(row["missing"]))
-            step_dt = controller_step(int(row["missing"]), slot, prev_slot, dt)  # as the loop decides
+            step_dt = controller_step(int(row["missing"]), slot, prev_slot, dt,
+                                      row_slot if hold_after_stall else -1)  # as the loop decides
+            row_slot = slot
             if step_dt is None:
                 tau_ctrl = hold.torque(q)
             else:

@@ -183,6 +183,7 @@ class ControlLoop:
         k = 0  # schedule slot: deadline k is base + k * period
         seq = 0  # cycles actually run (contiguous in the recording)
         last_step_k = -1  # slot of the controller's last step
+        prev_k = -1  # slot of the previous cycle, whose frames this cycle's feedback answers
         missing_before = 0
         lockstep_wait = self.collect_timeout_s
         progress_every = max(1, int(0.1 / dt))
@@ -238,7 +239,7 @@ class ControlLoop:
             reason = self.supervisor.check_feedback(self.q, self.dq, missing, self._missing_joints)
             # the controller gets the time that really passed since its last step (ros2_control
             # #1574), bounded; on stale feedback it is not stepped and the last command is held
-            step_dt = controller_step(missing, k, last_step_k, dt)
+            step_dt = controller_step(missing, k, last_step_k, dt, prev_k)
             if step_dt is None:
                 tau_ctrl = self.stale_hold.torque(self.q)
                 soft |= FLAG_HELD
@@ -294,6 +295,7 @@ class ControlLoop:
             res.io.add(io_ns)
             res.missing_frames += missing
             res.missed_deadlines += int(overrun or late > period_ns)
+            prev_k = k
             k += 1
             seq += 1
             if k >= next_status:

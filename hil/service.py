@@ -117,6 +117,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
     metadata = {"robot": cfg.robot, "config": str(Path(cfg.path).resolve()), "scenario": cfg.scenario.name,
                 "controller": cfg.controller.name, "clock": opts.clock, "rate_hz": str(rate),
                 "io_schedule": cfg.controller.io_schedule,
+                "hold_after_stall": "1",  # hil.supervisor.controller_step's rule since 2026-12-13
                 "params": json.dumps(params_dict(controller)),
                 "faults": json.dumps(list(opts.faults))}  # injected controller faults: replay needs them
     recorder = RecorderSpec(path=str(mcap_path), robot=cfg.robot, joint_names=cfg.joint_names,

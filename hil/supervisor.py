@@ -22,13 +22,17 @@ FLAG_HELD = 0x08  # feedback missing: the last command was held, the controller 
 MAX_STEP_PERIODS = 2
 
 
-def controller_step(missing: int, k: int, last_step_k: int, period_s: float) -> float | None:
+def controller_step(missing: int, k: int, last_step_k: int, period_s: float, prev_k: int = -1) -> float | None:
     """The dt for the controller at slot k, or None to hold the last command instead.
 
     Missing feedback means stale q/dq: stepping on them integrates an error that is not there
-    (and, at the first cycle, zeros). The loop and replay both decide with this function.
+    (and, at the first cycle, zeros). So does feedback read right after a stall: what a cycle
+    reads answers the frames of the cycle before it (slot `prev_k`; the previous SYNC, or the
+    previous commands), so after more than MAX_STEP_PERIODS lost slots it is the arm as it was
+    before the stall, set against the reference of now. The loop and replay both decide with
+    this function.
     """
-    if missing:
+    if missing or (prev_k >= 0 and k - prev_k > MAX_STEP_PERIODS):
         return None
     if last_step_k < 0:
         return period_s

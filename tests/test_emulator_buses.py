@@ -131,3 +131,49 @@ def test_realtime_two_sync_buses_answer_first_and_integrate_once_both_answered()
         for dev, host in pairs:
             dev.shutdown()
             host.shutdown()
+
+
+def test_realtime_sync_far_behind_the_arm_is_answered_from_the_arm_caught_up() -> None:
+    """A SYNC that finds the arm integrated more than SYNC_ANSWER_MAX_LAG_PERIODS behind it (the
+    emulator itself was stalled) is answered from the arm at the SYNC, integrated on the torques
+    that held, not from the arm as of the stall; the next period follows as usual."""
+    from virtual_bus.emulator import SYNC_ANSWER_MAX_LAG_PERIODS
+
+    plant = build_plant(load_scenario(CONFIGS / "scenarios" / "arm3dof.toml"))
+    twin = build_plant(load_scenario(CONFIGS / "scenarios" / "arm3dof.toml"))
+    channel = f"emu-lag-{uuid.uuid4().hex}"
+    dev, host_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    try:
+        joints = [Cia402Joint(f"joint{i + 1}", i + 1, SCALING) for i in range(3)]
+        tx = SilenceableBus(dev)
+        eb = EmulatedBus(bus=dev, group=Cia402DeviceGroup(tx, joints), indices=(0, 1, 2), silencer=tx)
+        emulator = Emulator(plant, [eb], clock="realtime", period_s=1e-3)
+        host = Cia402Bus(host_bus, joints, name=channel)
+        thread = threading.Thread(target=emulator.run, daemon=True)
+        thread.start()
+        try:
+            host.start(timeout=5.0)
+            for _ in range(3):  # the first SYNC with the drives enabled starts the arm's clock
+                host.begin_cycle()
+                assert host.collect(time.monotonic() + 1.0) == 0
+                host.send_torques(np.zeros(3))
+        finally:
+            emulator.stop()
+            thread.join(timeout=5)
+        assert not thread.is_alive() and emulator._released
+        while host_bus.recv(0.0) is not None:
+            pass
+        lag = (SYNC_ANSWER_MAX_LAG_PERIODS + 6) * 1e-3
+        twin.reset(plant.q, plant.dq, t=plant.t)
+        twin.advance(np.zeros(3), lag)  # the drives hold zero torque
+        q_stalled = plant.q
+        emulator.handle(eb, can.Message(arbitration_id=0x080, data=b"", is_extended_id=False),
+                        emulator._t0 + plant.t + lag)
+        answers = {m.arbitration_id: m for m in iter(lambda: host_bus.recv(0.0), None)}
+        counts = [codec.decode_tpdo1(0x181 + i, answers[0x181 + i].data).position_counts for i in range(3)]
+        assert counts == [SCALING.rad_to_counts(float(q)) for q in twin.q]
+        assert counts != [SCALING.rad_to_counts(float(q)) for q in q_stalled]  # the arm fell meanwhile
+        assert plant.t == pytest.approx(twin.t + 1e-3, abs=1e-9)
+    finally:
+        dev.shutdown()
+        host_bus.shutdown()

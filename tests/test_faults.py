@@ -7,6 +7,7 @@ stopping the arm while the controller is frozen or dead.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -115,6 +116,21 @@ def test_unknown_fault_kind_is_one_clear_line(tmp_path: Path) -> None:
     assert proc.stderr.strip().count("\n") == 0 and "unknown kind 'gremlins'" in proc.stderr
 
 
+@pytest.mark.parametrize("spec,words", [
+    ("stall:1.0", "stall takes T,SECONDS[,COUNT,GAP], got 1 value(s)"),
+    ("stall:1.0,0.05,2.5", "COUNT must be a whole number, got 2.5"),
+    ("stall:1.0,0.05,0", "COUNT must be >= 1"),
+    ("stall:1.0,-0.05", "SECONDS must be >= 0.0"),
+])
+def test_a_bad_stall_spec_names_what_is_wrong(spec: str, words: str) -> None:
+    from hil.faults import FaultSpecError, plan_faults
+
+    with pytest.raises(FaultSpecError, match=re.escape(words)):
+        plan_faults([spec], ["joint1", "joint2", "joint3"])
+    (fault,) = plan_faults(["stall:1.5,0.02,3"], ["joint1"]).process
+    assert (fault.kind, fault.at_s, fault.duration_s, fault.count, fault.gap_s) == ("stall", 1.5, 0.02, 3, 0.005)
+
+
 @pytest.mark.parametrize("fault,expect", [("sigstop:1.0,0.6", "frozen"), ("kill:1.0", "killed")])
 def test_drive_watchdogs_stop_the_arm_when_the_controller_goes_silent(tmp_path: Path, fault: str, expect: str) -> None:
     """Realtime: the drives' RPDO deadline trips, torque goes to zero and the brakes hold.
@@ -150,6 +166,29 @@ def test_plant_crash_is_lost_feedback(tmp_path: Path) -> None:
     result = demo(tmp_path, 2.0, "plant_crash:0.5")
     assert result["exit_code"] == int(StopReason.FEEDBACK_LOST), result["stop_detail"]
     assert read_recording(result["recording"]).complete
+
+
+def test_a_host_stall_of_the_whole_hil_is_ridden_out_and_replays(tmp_path: Path) -> None:
+    """Hub, plant and controller frozen at once for 60 ms, twice, 5 ms apart (what a host stall
+    does to a VM). The commands sent between the stalls count before the drives' 100 ms RPDO
+    watchdogs judge the silence, as they would for real drives (virtual_bus.emulator_loop); the
+    first cycle after each stall reads the arm as it was before it and is held, not stepped
+    (hil.supervisor.controller_step); the run goes on, and hil replay agrees cycle for cycle."""
+    from hil.replay import replay
+    from hil.supervisor import FLAG_HELD, MAX_STEP_PERIODS
+
+    result = demo(tmp_path, 2.0, "stall:1.0,0.06,2,0.005", clock="realtime")
+    rec = read_recording(result["recording"])
+    assert not [e for e in events(result) if "RPDO timeout" in e[2]], events(result)
+    assert result["exit_code"] == 0, result.get("error")
+    slots = np.rint(rec.cycles["t"] * 1000.0).astype(np.int64)  # arm3dof.toml: 1 kHz
+    gaps = np.diff(slots)
+    stalls = np.flatnonzero(gaps >= 50) + 1  # the first cycle after each injected stall
+    assert len(stalls) == 2, gaps[gaps > 1]
+    after = np.flatnonzero(gaps > MAX_STEP_PERIODS) + 1
+    held = (rec.cycles["flags"][after] & FLAG_HELD) != 0
+    assert held.all(), list(zip(after, rec.cycles["missing"][after], held))
+    assert replay(result["recording"]).identical
 
 
 def test_stale_feedback_decays_toward_gravity_and_replays(tmp_path: Path) -> None:

@@ -89,3 +89,20 @@ def test_stale_hold_holds_then_decays_toward_gravity() -> None:
     assert len(seen) == 1 and np.array_equal(seen[0], q)  # g once per stale stretch
     hold.stepped(np.zeros(3))  # fresh feedback: the next stretch starts from the new command
     assert np.array_equal(hold.torque(q), np.zeros(3))
+
+
+def test_the_controller_is_not_stepped_on_feedback_from_before_a_stall() -> None:
+    """A cycle's feedback answers the previous cycle's frames: after more than MAX_STEP_PERIODS
+    lost slots it shows the arm before the stall, so that cycle is held; the next one steps on a
+    dt bounded at MAX_STEP_PERIODS periods, and a recording without the rule (prev_k = -1)
+    keeps the old decision."""
+    from hil.supervisor import MAX_STEP_PERIODS, controller_step
+
+    dt = 1e-3
+    assert controller_step(0, 10, 9, dt, 9) == dt
+    assert controller_step(0, 11, 9, dt, 9) == 2 * dt  # one deadline missed: still fresh enough
+    assert controller_step(0, 9 + MAX_STEP_PERIODS + 1, 9, dt, 9) is None
+    assert controller_step(0, 70, 9, dt, 9) is None
+    assert controller_step(0, 71, 9, dt, 70) == MAX_STEP_PERIODS * dt  # the cycle after it steps
+    assert controller_step(0, 70, 9, dt) == MAX_STEP_PERIODS * dt  # no previous slot given: as before
+    assert controller_step(2, 10, 9, dt, 9) is None  # missing feedback is held either way

@@ -47,6 +47,13 @@ _selectable = selectable
 
 CLOCKS = ("realtime", "lockstep")
 
+#: Realtime SYNC: the drives answer at once from the arm as integrated so far, which is at most
+#: a period behind. When a SYNC finds it further behind than this many periods (the emulator
+#: itself was stalled, as a host stall freezes it with the controller), the arm first catches up
+#: on the torques that held: an answer from the arm as of the stall would be stale by the whole
+#: stall, where a real drive samples the arm as it is. (Realtime MIT: MIT_PREDICT_MAX_S.)
+SYNC_ANSWER_MAX_LAG_PERIODS = 4
+
 
 class Emulator(RunLoop):
     def __init__(self, plant: ArmPlant, buses: Sequence[EmulatedBus], *, clock: str, period_s: float,
@@ -224,7 +231,8 @@ class Emulator(RunLoop):
 
     def _answer_then_integrate(self, eb: EmulatedBus, now: float) -> None:
         """Realtime SYNC: the drives answer at once with the arm as integrated so far (a drive
-        samples in microseconds; a plant step takes longer). Once every SYNC bus answered its
+        samples in microseconds; a plant step takes longer), unless that is further behind than
+        :data:`SYNC_ANSWER_MAX_LAG_PERIODS` (then the arm catches up first). Once every SYNC bus answered its
         SYNC of this cycle (at once with one bus), the arm catches up with the cycle boundary
         (the first of those SYNCs) on the torques that held until each bus's SYNC, and the next
         period is integrated on the torques just latched, while the controller computes.
@@ -238,6 +246,10 @@ class Emulator(RunLoop):
             self._integrate_cycle()
         if not self._answered:
             self._cycle_start = now
+            lag = now - self._t0 - self.plant.t
+            if lag > SYNC_ANSWER_MAX_LAG_PERIODS * self.period_s:
+                self._move(lag)
+                self._publish_state()
         eb.group.on_sync(self.device_time(now), self._hold[key])
         self._answered.add(key)
         if len(self._answered) == len(self._sync_buses):

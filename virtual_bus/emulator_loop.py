@@ -11,12 +11,21 @@ import queue
 import select
 import threading
 import time
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence
 
 import can
 
 from virtual_bus.bus import HubBus
 from virtual_bus.emulator_types import EmulatedBus, EmulatorError, EmulatorStats
+
+#: frames already waiting that are handled before the drives' timers run. When the emulator
+#: itself was stalled (a host stall freezes it with the controller and the hub), the commands
+#: that arrived meanwhile must count before a watchdog judges the silence: a real drive would
+#: have had them. Bounded, so that a babbling bus cannot starve the timers.
+PENDING_BEFORE_TIMERS = 64
+
+#: the next frame already waiting, without blocking (None: nothing waiting)
+Pending = Callable[[], Optional[tuple[EmulatedBus, can.Message]]]
 
 
 class RunLoop:
@@ -40,18 +49,29 @@ class RunLoop:
             return self._run_select(fds)
         if len(self.buses) == 1:
             eb = self.buses[0]
+            pending = self._pending_on(self.buses)
             while not self._stop.is_set():
                 timeout = max(0.0, min(0.05, next_poll - self.device_time(time.monotonic()))) if next_poll else 0.05
                 try:
                     msg = eb.bus.recv(timeout)
                 except can.CanError as err:
                     raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
-                next_poll = self._served(eb, msg, time.monotonic(), next_poll)
+                next_poll = self._served(eb, msg, time.monotonic(), next_poll, pending)
             return self.stats
         inbox: queue.SimpleQueue[tuple[EmulatedBus, can.Message | Exception]] = queue.SimpleQueue()
         readers = [threading.Thread(target=self._reader, args=(eb, inbox), daemon=True) for eb in self.buses]
         for r in readers:
             r.start()
+
+        def waiting() -> tuple[EmulatedBus, can.Message] | None:
+            try:
+                eb, item = inbox.get_nowait()
+            except queue.Empty:
+                return None
+            if isinstance(item, Exception):
+                raise EmulatorError(f"bus {eb.bus.channel_info}: {item}") from item
+            return eb, item
+
         while not self._stop.is_set():
             dev = self.device_time(time.monotonic())
             try:
@@ -60,13 +80,14 @@ class RunLoop:
                 eb, item = self.buses[0], None
             if isinstance(item, Exception):
                 raise EmulatorError(f"bus {eb.bus.channel_info}: {item}") from item
-            next_poll = self._served(eb, item, time.monotonic(), next_poll)
+            next_poll = self._served(eb, item, time.monotonic(), next_poll, waiting)
         return self.stats
 
     def _run_select(self, fds: list[int]) -> EmulatorStats:
         """Several buses in this thread: wait on all their sockets at once, then take one frame
         from each readable bus per round (no reader thread, so no thread hop per frame)."""
         pairs = list(zip(fds, self.buses))
+        pending = self._pending_on(self.buses)
         next_poll = 0.0
         while not self._stop.is_set():
             dev = self.device_time(time.monotonic())
@@ -82,7 +103,7 @@ class RunLoop:
                     msg = eb.bus.recv(0.0)
                 except can.CanError as err:
                     raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
-                next_poll = self._served(eb, msg, time.monotonic(), next_poll)
+                next_poll = self._served(eb, msg, time.monotonic(), next_poll, pending)
             if not ready:
                 now = time.monotonic()
                 dev = self.device_time(now)
@@ -91,16 +112,39 @@ class RunLoop:
                     self._idle(now)
         return self.stats
 
-    def _served(self, eb: EmulatedBus, msg: can.Message | None, now: float, next_poll: float) -> float:
-        """Handle one frame (or none: a timeout), then run the drives' timers when due;
-        returns when they are next due (device time)."""
+    def _served(self, eb: EmulatedBus, msg: can.Message | None, now: float, next_poll: float,
+                pending: Pending) -> float:
+        """Handle one frame (or none: a timeout), then run the drives' timers when due, after
+        the frames already waiting (:data:`PENDING_BEFORE_TIMERS`); returns when the timers are
+        next due (device time)."""
         if msg is not None:
             self.handle(eb, msg, now)
         dev = self.device_time(now)
         if dev >= next_poll:
+            for _ in range(PENDING_BEFORE_TIMERS):
+                waiting = pending()
+                if waiting is None:
+                    break
+                now = time.monotonic()
+                self.handle(waiting[0], waiting[1], now)
+            dev = self.device_time(now)
             next_poll = self._next_poll(dev)
             self._idle(now)
         return next_poll
+
+    @staticmethod
+    def _pending_on(buses: Sequence[EmulatedBus]) -> Pending:
+        """The next frame already waiting on any of `buses`, in bus order (recv without waiting)."""
+        def waiting() -> tuple[EmulatedBus, can.Message] | None:
+            for eb in buses:
+                try:
+                    msg = eb.bus.recv(0.0)
+                except can.CanError as err:
+                    raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
+                if msg is not None:
+                    return eb, msg
+            return None
+        return waiting
 
     def _reader(self, eb: EmulatedBus, inbox: "queue.SimpleQueue[Any]") -> None:
         while not self._stop.is_set():
