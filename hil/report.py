@@ -22,6 +22,7 @@ import numpy as np
 from hil.errors import HilError
 from hil.report_bus import frame_seconds
 from hil.report_read import REPORT_FIELDS, ReportRun, read_for_report
+from hil.stats import schedule_stalls
 from hil.telemetry import LogLevel
 
 __all__ = ["PLOTS", "REPORT_FIELDS", "ReportRun", "frame_seconds", "make_report", "read_for_report"]
@@ -173,7 +174,12 @@ def make_report(recording: str | os.PathLike[str], out_dir: str | os.PathLike[st
     md += ["## Loop timing [µs]", ""]
     md += _table(("quantity", *(f"p{p:g}" for p in PERCENTILES), "max"),
                  [(field.removesuffix("_ns"), *timing[field].values()) for field in timing])
-    md += [f"Overruns: {int(c['overrun'].sum())} · cycles with missing feedback: {int((c['missing'] > 0).sum())}", ""]
+    line = f"Overruns: {int(c['overrun'].sum())} · cycles with missing feedback: {int((c['missing'] > 0).sum())}"
+    stalls = schedule_stalls(c["t"], float(run["rate_hz"])) if "rate_hz" in run else None
+    if stalls is not None and stalls["skipped"]:
+        line += (f" · deadlines skipped after {stalls['stalls']} stall(s): {stalls['skipped']} (the longest "
+                 f"{stalls['longest_s'] * 1e3:g} ms, before t = {stalls['longest_at_s']:.3f} s)")
+    md += [line, ""]
     md += [f"## Bus load (bit rate: {rate_source})", ""]
     md += _table(("bus", "bitrate [bit/s]", "mean load [%]", f"max load per {bin_s * 1e3:g} ms [%]", "frames tx",
                   "frames rx"),
@@ -189,6 +195,6 @@ def make_report(recording: str | os.PathLike[str], out_dir: str | os.PathLike[st
     result = {"summary": str(summary), "plots": {k: str(out / v) for k, v in plots.items()}, "metrics": metrics,
               "timing_us": timing, "steady_after_s": steady_after_s, "bitrate_source": rate_source,
               "bus": {n: {k: v for k, v in b.items() if k != "load"} for n, b in load["buses"].items()},
-              "cycles": len(c), "events": len(rec.events), "complete": rec.complete}
+              "cycles": len(c), "events": len(rec.events), "complete": rec.complete, "stalls": stalls}
     (out / "report.json").write_text(json.dumps(result, indent=2, default=float))
     return result

@@ -37,3 +37,20 @@ class LatencyHistogram:
             "p999": self.percentile_us(99.9),
             "max": self.max_ns / 1000.0,
         }
+
+
+def schedule_stalls(t: np.ndarray, rate_hz: float) -> dict[str, float | int | None]:
+    """Deadlines the loop skipped after stalls, from its recorded slot times t = slot / rate.
+
+    ``skipped``: slots no cycle ran in; ``stalls``: how many times it happened; ``longest_s``
+    and ``longest_at_s``: the longest stretch between two cycles, and the loop time of the first
+    cycle after it (None without a skipped slot).
+    """
+    slots = np.rint(np.asarray(t, dtype=float) * rate_hz).astype(np.int64)
+    steps = np.diff(slots)
+    over = steps > 1
+    if not over.any():
+        return {"skipped": 0, "stalls": 0, "longest_s": None, "longest_at_s": None}
+    i = int(np.argmax(steps))
+    return {"skipped": int((steps[over] - 1).sum()), "stalls": int(over.sum()),
+            "longest_s": float(steps[i]) / rate_hz, "longest_at_s": float(t[i + 1])}

@@ -142,3 +142,28 @@ def test_a_run_in_parts_is_reported_whole(tmp_path):
     result = make_report(tmp_path / "run.mcap", tmp_path / "r", bitrate=500_000)
     assert result["cycles"] == 2500 and result["complete"]
     assert result["bus"]["can0"]["frames_tx"] == int(((frames["bus"] == 0) & (frames["tx"] == 1)).sum())
+
+
+def test_stalls_are_counted_from_the_slots_and_reported(tmp_path):
+    """Deadlines skipped after stalls (the loop's slot jumps, t = slot / rate): counted, the
+    longest named with where it ended, in report.md and report.json; none in a steady run."""
+    from hil.stats import schedule_stalls
+
+    t = np.arange(10) * 1e-3
+    assert schedule_stalls(t, 1000.0) == {"skipped": 0, "stalls": 0, "longest_s": None, "longest_at_s": None}
+    t[4:] += 0.002  # two slots lost after cycle 3
+    t[7:] += 0.060  # sixty more after cycle 6
+    assert schedule_stalls(t, 1000.0) == {"skipped": 62, "stalls": 2, "longest_s": pytest.approx(0.061),
+                                          "longest_at_s": pytest.approx(t[7])}
+
+    cycles = make_cycles(1000, len(JOINTS))
+    cycles["t"][500:] += 0.045
+    cycles["stamp_ns"][500:] += 45_000_000
+    path = tmp_path / "stalled.mcap"
+    with McapRecorder(path, robot="arm", joint_names=JOINTS, bus_names=BUSES,
+                      metadata={"controller": "ismc", "clock": "realtime", "rate_hz": "1000"}) as rec:
+        rec.write_cycles(cycles, make_frames(cycles, len(JOINTS), n_buses=2))
+    result = make_report(path, tmp_path / "r")
+    assert result["stalls"]["skipped"] == 45 and result["stalls"]["longest_s"] == pytest.approx(0.046)
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "deadlines skipped after 1 stall(s): 45 (the longest 46 ms, before t = 0.545 s)" in text
