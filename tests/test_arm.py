@@ -211,6 +211,27 @@ def test_ab4_below_four_substeps_is_rk4_and_needs_a_known_method(paper: RobotMod
         ArmPlant(paper, [0.0, 0.0], [0.0, 0.0], method="euler")
 
 
+def test_advance_takes_another_method_for_one_call(paper: RobotModel) -> None:
+    """The realtime emulator integrates a long catch-up with ab4 on an rk4 plant: that call is
+    bit for bit an ab4 plant's, the next one is rk4 again, and an unknown method is refused."""
+    rk4 = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0])
+    ab4 = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], method="ab4")
+    ref = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0])
+    rk4.advance([1.0, 0.5], 0.02, method="ab4")
+    ab4.advance([1.0, 0.5], 0.02)
+    ref.advance([1.0, 0.5], 0.02)
+    np.testing.assert_array_equal(rk4.q, ab4.q)
+    np.testing.assert_array_equal(rk4.dq, ab4.dq)
+    assert not np.array_equal(rk4.q, ref.q)  # a different integrator, within roundoff of it
+    np.testing.assert_allclose(rk4.q, ref.q, atol=1e-9)
+    ref.reset(rk4.q, rk4.dq)
+    rk4.advance([0.2, 0.1], 1e-3)
+    ref.advance([0.2, 0.1], 1e-3)
+    np.testing.assert_array_equal(rk4.q, ref.q)
+    with pytest.raises(PlantError, match="method"):
+        rk4.advance([0.2, 0.1], 1e-3, method="euler")
+
+
 def test_ab4_non_finite_result_raises_and_keeps_the_state(paper: RobotModel) -> None:
     plant = ArmPlant(paper, [0.3, 0.5], [0.0, 0.0], method="ab4")
     with pytest.raises(PlantError, match="non-finite"):

@@ -233,10 +233,11 @@ class ArmPlant:
         self.advance(tau, max(duration, 0.0))
         self._t = float(t_target)
 
-    def advance(self, tau: Sequence[float] | np.ndarray, duration: float) -> None:
+    def advance(self, tau: Sequence[float] | np.ndarray, duration: float, *, method: str | None = None) -> None:
         """Hold τ [N·m] for ``duration`` [s]: ceil(duration/substep_s) equal sub-steps
         (classical RK4, or with ``method="ab4"`` RK4 for the first three and Adams–Bashforth
-        for the rest, see :meth:`_integrate_ab4`).
+        for the rest, see :meth:`_integrate_ab4`). ``method`` overrides the plant's own for
+        this call.
 
         The state is committed only if it stays finite.
         :raises PlantError: non-finite or wrong-size τ, negative duration, non-finite result.
@@ -252,7 +253,9 @@ class ArmPlant:
         n_sub = max(1, math.ceil(duration / self.substep_s - 1e-9))
         h = duration / n_sub
         inputs = self._stage_inputs(tau, h, n_sub)
-        if self.method == "ab4" and n_sub > 3:
+        if method is not None and method not in INTEGRATORS:
+            raise PlantError(f"method must be one of {', '.join(INTEGRATORS)}, got {method!r}")
+        if (method or self.method) == "ab4" and n_sub > 3:
             final = self._integrate_ab4(self._q, self._dq, tau, inputs, h, n_sub)
         else:
             final = self._integrate(self._q, self._dq, tau, inputs, h, n_sub)

@@ -54,6 +54,11 @@ CLOCKS = ("realtime", "lockstep")
 #: stall, where a real drive samples the arm as it is. (Realtime MIT: MIT_PREDICT_MAX_S.)
 SYNC_ANSWER_MAX_LAG_PERIODS = 4
 
+#: Realtime: a span of at least this many periods integrated at once (the emulator catching up
+#: after its own stall) goes through 4-step Adams–Bashforth, a third of RK4's ABA calls at the
+#: same sub-step and accuracy (tests/test_arm.py), so that the drives answer again sooner.
+CATCH_UP_AB4_PERIODS = 5
+
 
 class Emulator(RunLoop):
     def __init__(self, plant: ArmPlant, buses: Sequence[EmulatedBus], *, clock: str, period_s: float,
@@ -186,7 +191,9 @@ class Emulator(RunLoop):
         hold the braked joints."""
         self._update_brakes()
         if duration > 0:
-            self.plant.advance(self._torques().copy() if tau is None else tau, duration)
+            catch_up = self.clock == "realtime" and duration >= CATCH_UP_AB4_PERIODS * self.period_s
+            self.plant.advance(self._torques().copy() if tau is None else tau, duration,
+                               method="ab4" if catch_up else None)
         self._apply_brakes()
         self._fire_faults()
 
