@@ -275,6 +275,7 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
         "stop_reason": summary.get("stop_reason"),
         "cycles": loop["cycles"],
         "cycles_expected": expected,
+        "skipped": int(loop.get("skipped", 0)),  # realtime: slots lost to stalls, no cycle ran in them
         "missed": loop["missed"],
         "missing_frames": loop["missing_frames"],
         "late_us_p50": loop["late_us_p50"],
@@ -288,10 +289,17 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
         "contiguous": bool(sequences["contiguous"] and sequences["cycles"] == loop["cycles"]),
         "machine": {"cpus": os.cpu_count(), "loadavg_end": list(os.getloadavg())},
     }
-    report["ok"] = bool(report["contiguous"] and code == 0 and loop["cycles"] == expected)
+    report["ok"] = bool(report["contiguous"] and code == 0
+                        and ran_whole_schedule(loop["cycles"], report["skipped"], expected))
     if opts.json_path:
         Path(opts.json_path).write_text(json.dumps(report, indent=2))
     return report
+
+
+def ran_whole_schedule(cycles: int, skipped: int, expected: int) -> bool:
+    """Every slot of the schedule had its cycle, or (realtime) was lost to a stall and skipped:
+    a realtime loop keeps its schedule through a stall, so it runs fewer cycles than slots."""
+    return cycles + skipped == expected
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -299,7 +307,9 @@ def format_report(r: dict[str, Any]) -> str:
     sink = r["memory"].get("record-sink", {})
     s = r["sequences"]
     lines = [
-        f"soak   {r['duration_s']:g} s · {r['cycles']}/{r['cycles_expected']} cycles · stop {r['stop_reason']} · "
+        f"soak   {r['duration_s']:g} s · {r['cycles']}/{r['cycles_expected']} cycles"
+        + (f" ({r['skipped']} slots skipped after stalls)" if r.get("skipped") else "")
+        + f" · stop {r['stop_reason']} · "
         f"missed {r['missed']} · "
         f"missing frames {r['missing_frames']} · late p99 {r['late_us_p99']:.0f} µs, max {r['late_us_max']:.0f} µs",
         f"memory controller RSS {c.get('rss_mb_start', float('nan')):.1f} -> {c.get('rss_mb_end', float('nan')):.1f} MB; "

@@ -126,3 +126,21 @@ def test_bench_hop_measures_the_hub_beside_a_raw_socket(tmp_path: Path) -> None:
     # a frame through the bit-timed hub cannot beat its wire time, there and back
     assert hub["p50"] >= 2 * rep["wire_us_per_frame"]
     assert rep["ratio_p50_to_raw"] == pytest.approx(rep["hub_round_trip_beyond_wire_us"]["p50"] / raw["p50"])
+
+
+def test_a_soak_that_skipped_stalled_slots_still_ran_its_whole_schedule(tmp_path: Path) -> None:
+    """Realtime keeps the schedule through a stall, so cycles + skipped slots is the schedule;
+    a run that stopped early is short of it either way. And a short realtime soak says so."""
+    from hil.bench_soak import ran_whole_schedule
+
+    assert ran_whole_schedule(600_000, 0, 600_000)
+    assert ran_whole_schedule(598_939, 1061, 600_000)
+    assert not ran_whole_schedule(109_354, 0, 600_000)
+    assert not ran_whole_schedule(598_939, 0, 600_000)
+    out = tmp_path / "soak.json"
+    code = main(["bench", "soak", "--duration", "1.5", "--out", str(tmp_path / "run"), "--json", str(out),
+                 "--sample-s", "0.2"])
+    report = json.loads(out.read_text())
+    assert report["stop_reason"] == "NONE"
+    assert report["cycles"] + report["skipped"] == report["cycles_expected"] == 1500
+    assert report["ok"] and code == 0
