@@ -23,6 +23,15 @@ DEFAULT_CONFIG = str(Path(__file__).resolve().parent.parent / "configs" / "arm3d
 DEFAULT_PRIORITY = 80
 #: cyclictest starts after this many reported cycles (the loop is then in steady state)
 START_AFTER_CYCLES = 100
+#: a run that ended before its schedule (a safety stop after a host stall) is run again this
+#: many times; its numbers describe a few cycles, not the configuration, and would make the
+#: on/off comparison meaningless
+RETRIES = 1
+
+
+def completed(run: dict[str, Any]) -> bool:
+    """Did the run end normally (not on a safety stop or an error)?"""
+    return run.get("exit_code") == 0 and run.get("stop_reason") in (None, "NONE")
 
 
 def default_cpu() -> int:
@@ -74,16 +83,23 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
     for r in range(repeat):
         order += ["on", "off"] if r % 2 == 0 else ["off", "on"]
     runs: dict[str, list[dict[str, Any]]] = {"on": [], "off": []}
+    incomplete: list[dict[str, Any]] = []  # runs that ended early: reported, not pooled
     for i, which in enumerate(order):
-        log(f"run {i + 1}/{len(order)}: telemetry+recording {which}, {duration_s:g} s at {rate_hz:g} Hz, "
-            f"SCHED_FIFO {priority} on CPU {cpu}")
-        r = one_run(configs[which], root / f"run{i}-{which}", duration_s=duration_s, rate_hz=rate_hz,
-                    priority=priority, cpu=cpu, with_cyclictest=have_ct)
-        runs[which].append(r)
-        ct = r["cyclictest"] or {}
-        log(f"    loop late p50/p99/p99.9/max {_fmt(r['late_us'])} µs, missed {r['missed']}/{r['cycles']}, "
-            f"missing frames {r['missing_frames']}; cyclictest {_fmt(ct) if 'p99' in ct else ct or '-'}; "
-            f"p99 ratio {_num(r['p99_ratio_to_cyclictest'])}")
+        for attempt in range(1 + RETRIES):
+            log(f"run {i + 1}/{len(order)}: telemetry+recording {which}, {duration_s:g} s at {rate_hz:g} Hz, "
+                f"SCHED_FIFO {priority} on CPU {cpu}" + (f" (again, try {attempt + 1})" if attempt else ""))
+            r = one_run(configs[which], root / f"run{i}-{which}" / f"try{attempt}", duration_s=duration_s,
+                        rate_hz=rate_hz, priority=priority, cpu=cpu, with_cyclictest=have_ct)
+            ct = r["cyclictest"] or {}
+            log(f"    loop late p50/p99/p99.9/max {_fmt(r['late_us'])} µs, missed {r['missed']}/{r['cycles']}, "
+                f"missing frames {r['missing_frames']}; cyclictest {_fmt(ct) if 'p99' in ct else ct or '-'}; "
+                f"p99 ratio {_num(r['p99_ratio_to_cyclictest'])}")
+            if completed(r):
+                runs[which].append(r)
+                break
+            log(f"    ended early ({r.get('stop_reason')}, exit {r.get('exit_code')}) after {r['cycles']} cycles: "
+                "left out of the numbers")
+            incomplete.append({"telemetry": which, "try": attempt, **r})
     on, off = _pool(runs["on"]), _pool(runs["off"])
     # the cost on p99 of the loop's whole work per cycle (wake-up to the end of the hand-off to
     # the sink): what telemetry + recording add to the loop. The wake lateness is reported too,
@@ -103,7 +119,7 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
         "telemetry_recording_p99_cost": _median([c - 1.0 for c in cost if c is not None]),
         "telemetry_recording_p999_cost": _median([c - 1.0 for c in cost_tail if c is not None]),
         "telemetry_recording_late_p99_cost": _median([c - 1.0 for c in late_cost if c is not None]),
-        "on": on, "off": off, "runs": runs,
+        "on": on, "off": off, "runs": runs, "incomplete": incomplete,
         "targets": {
             "p99_ratio_to_cyclictest<=2": _le(on["p99_ratio_to_cyclictest"], 2.0),
             "miss_rate<=0.001": _le(on["miss_rate"], 0.001),
@@ -180,6 +196,9 @@ def print_loop_report(rep: dict[str, Any], log=print) -> None:
             f"compute p50 {med('compute_us_p50')} µs, I/O p50 {med('io_us_p50')} µs, "
             f"cycle work p99 {med('busy_us_p99')} µs; "
             f"cyclictest p99 {med('cyclictest_us_p99')} µs; p99 ratio {_num(p['p99_ratio_to_cyclictest'])}")
+    for r in rep.get("incomplete", []):
+        log(f"left out: a telemetry+recording {r['telemetry']} run that ended after {r['cycles']} cycles "
+            f"({r.get('stop_reason')}, exit {r.get('exit_code')})")
     log(f"telemetry+recording cost on the cycle work's p99: {_num(rep['telemetry_recording_p99_cost'])} "
         f"(p99.9 {_num(rep['telemetry_recording_p999_cost'])}, wake lateness p99 "
         f"{_num(rep['telemetry_recording_late_p99_cost'])}); targets: {rep['targets']}")
