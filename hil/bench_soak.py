@@ -298,8 +298,9 @@ def run_soak(cfg: Any, opts: SoakOptions, *, log: Any = None) -> dict[str, Any]:
 
 def ran_whole_schedule(cycles: int, skipped: int, expected: int) -> bool:
     """Every slot of the schedule had its cycle, or (realtime) was lost to a stall and skipped:
-    a realtime loop keeps its schedule through a stall, so it runs fewer cycles than slots."""
-    return cycles + skipped == expected
+    a realtime loop keeps its schedule through a stall, so it runs fewer cycles than slots (a
+    stall at the very end may skip past the last slot)."""
+    return cycles <= expected <= cycles + skipped
 
 
 def format_report(r: dict[str, Any]) -> str:

@@ -145,6 +145,7 @@ def test_a_soak_that_skipped_stalled_slots_still_ran_its_whole_schedule(tmp_path
     assert ran_whole_schedule(598_939, 1061, 600_000)
     assert not ran_whole_schedule(109_354, 0, 600_000)
     assert not ran_whole_schedule(598_939, 0, 600_000)
+    assert ran_whole_schedule(599_990, 40, 600_000)  # a stall over the end skipped past the last slot
     out = tmp_path / "soak.json"
     code = main(["bench", "soak", "--duration", "1.5", "--out", str(tmp_path / "run"), "--json", str(out),
                  "--sample-s", "0.2"])
@@ -152,5 +153,5 @@ def test_a_soak_that_skipped_stalled_slots_still_ran_its_whole_schedule(tmp_path
     assert report["cycles_expected"] == 1500 and report["contiguous"]
     # a host stall in the soft start can end a run this short on a safety stop (then it is not ok)
     whole = report["stop_reason"] == "NONE"
-    assert (report["cycles"] + report["skipped"] == 1500) == whole, report
+    assert (report["cycles"] + report["skipped"] >= 1500) == whole, report
     assert report["ok"] == whole and (code == 0) == whole
