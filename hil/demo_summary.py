@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hil.config import HilConfig
+from hil.stats import schedule_stalls
 
 if TYPE_CHECKING:
     from hil.demo import DemoOptions
@@ -55,6 +56,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
         for i, name in enumerate(cfg.joint_names):
             joints.append({"name": name, "rms_err_ss": metrics["rms_err_ss"][i], "max_err_ss": metrics["max_err_ss"][i],
                            "tv_per_s": metrics["tv_per_s"][i], "K_mean_ss": metrics["K_mean_ss"][i]})
+    stalls = schedule_stalls(rec.cycles["t"], cfg.controller.rate_hz) if rec is not None and rec.cycles.size else None
     loop = summary["loop"]
     bus = dict(summary["bus"])
     hub_loads = []
@@ -80,6 +82,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
         "bus": {"load": bus["load"], "loads": bus.get("loads"), "frames_tx": bus["frames_tx"], "frames_rx": bus["frames_rx"],
                 "hub_load": hub_loads or None, "counters": bus.get("counters"),
                 "injected": hub_faults or None},
+        "stalls": stalls,
         "recording": recording,
         "recording_parts": rec.parts if rec is not None else [],
         "recording_cycles": int(rec.cycles.size) if rec is not None else 0,
@@ -104,6 +107,10 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
     console.print(f"loop   {lp['cycles']} cycles at {lp['rate_hz']:g} Hz · wake late p50 {lp['late_us_p50']:.0f} µs, "
                   f"p99 {lp['late_us_p99']:.0f} µs, max {lp['late_us_max']:.0f} µs · missed {lp['missed']} · "
                   f"missing frames {lp['missing_frames']} · compute p50 {lp['compute_us_p50']:.0f} µs")
+    stalls = result.get("stalls")
+    if stalls and stalls["skipped"]:
+        console.print(f"stalls {stalls['skipped']} deadlines skipped after {stalls['stalls']} host stall(s), the longest "
+                      f"{stalls['longest_s'] * 1e3:g} ms (before t = {stalls['longest_at_s']:.3f} s): the schedule was kept")
     console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
     parts = len(result.get("recording_parts") or ())
     more = f" and {parts - 1} more part(s) (hil.recording_parts)" if parts > 1 else ""

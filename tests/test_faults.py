@@ -185,6 +185,8 @@ def test_a_host_stall_of_the_whole_hil_is_ridden_out_and_replays(tmp_path: Path)
     gaps = np.diff(slots)
     stalls = np.flatnonzero(gaps >= 50) + 1  # the first cycle after each injected stall
     assert len(stalls) == 2, gaps[gaps > 1]
+    summary = result["stalls"]  # the demo's own account of them (hil.stats.schedule_stalls)
+    assert summary["skipped"] == int((gaps[gaps > 1] - 1).sum()) >= 2 * 49 and summary["longest_s"] >= 0.05
     after = np.flatnonzero(gaps > MAX_STEP_PERIODS) + 1
     held = (rec.cycles["flags"][after] & FLAG_HELD) != 0
     assert held.all(), list(zip(after, rec.cycles["missing"][after], held))
