@@ -239,8 +239,8 @@ class Emulator(RunLoop):
     def _answer_then_integrate(self, eb: EmulatedBus, now: float) -> None:
         """Realtime SYNC: the drives answer at once with the arm as integrated so far (a drive
         samples in microseconds; a plant step takes longer), unless that is further behind than
-        :data:`SYNC_ANSWER_MAX_LAG_PERIODS` (then the arm catches up first). Once every SYNC bus answered its
-        SYNC of this cycle (at once with one bus), the arm catches up with the cycle boundary
+        :data:`SYNC_ANSWER_MAX_LAG_PERIODS` (then the arm catches up first). Once every SYNC bus
+        answered its SYNC of this cycle (at once with one bus), the arm catches up with the cycle boundary
         (the first of those SYNCs) on the torques that held until each bus's SYNC, and the next
         period is integrated on the torques just latched, while the controller computes.
 
