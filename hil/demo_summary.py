@@ -109,8 +109,9 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
                   f"missing frames {lp['missing_frames']} · compute p50 {lp['compute_us_p50']:.0f} µs")
     stalls = result.get("stalls")
     if stalls and stalls["skipped"]:
-        console.print(f"stalls {stalls['skipped']} deadlines skipped after {stalls['stalls']} host stall(s), the longest "
-                      f"{stalls['longest_s'] * 1e3:g} ms (before t = {stalls['longest_at_s']:.3f} s): the schedule was kept")
+        console.print(f"gaps   {stalls['skipped']} deadline(s) skipped in {stalls['stalls']} stall(s) of the loop, the "
+                      f"longest {stalls['longest_s'] * 1e3:g} ms (before t = {stalls['longest_at_s']:.3f} s); "
+                      "the schedule was kept")
     console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
     parts = len(result.get("recording_parts") or ())
     more = f" and {parts - 1} more part(s) (hil.recording_parts)" if parts > 1 else ""

@@ -177,8 +177,8 @@ def make_report(recording: str | os.PathLike[str], out_dir: str | os.PathLike[st
     line = f"Overruns: {int(c['overrun'].sum())} · cycles with missing feedback: {int((c['missing'] > 0).sum())}"
     stalls = schedule_stalls(c["t"], float(run["rate_hz"])) if "rate_hz" in run else None
     if stalls is not None and stalls["skipped"]:
-        line += (f" · deadlines skipped after {stalls['stalls']} stall(s): {stalls['skipped']} (the longest "
-                 f"{stalls['longest_s'] * 1e3:g} ms, before t = {stalls['longest_at_s']:.3f} s)")
+        line += (f" · deadlines skipped in {stalls['stalls']} stall(s) of the loop: {stalls['skipped']} (the "
+                 f"longest {stalls['longest_s'] * 1e3:g} ms, before t = {stalls['longest_at_s']:.3f} s)")
     md += [line, ""]
     md += [f"## Bus load (bit rate: {rate_source})", ""]
     md += _table(("bus", "bitrate [bit/s]", "mean load [%]", f"max load per {bin_s * 1e3:g} ms [%]", "frames tx",

@@ -166,4 +166,4 @@ def test_stalls_are_counted_from_the_slots_and_reported(tmp_path):
     result = make_report(path, tmp_path / "r")
     assert result["stalls"]["skipped"] == 45 and result["stalls"]["longest_s"] == pytest.approx(0.046)
     text = (tmp_path / "r" / "report.md").read_text()
-    assert "deadlines skipped after 1 stall(s): 45 (the longest 46 ms, before t = 0.545 s)" in text
+    assert "deadlines skipped in 1 stall(s) of the loop: 45 (the longest 46 ms, before t = 0.545 s)" in text
