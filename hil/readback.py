@@ -68,11 +68,12 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
     part = PartReader(path)
     while part.pump(1 << 62):
         pass
-    decoder, info = part.decoder, part.info
+    decoder = part.decoder
+    robot, joint_names, bus_names = part.header()
     try:
         return Recording(
-            path=part.path, complete=part.complete, robot=info["robot"], joint_names=json.loads(info["joint_names"]),
-            bus_names=json.loads(info["bus_names"]), cycles=decoder.cycles(), frames=decoder.frames(),
+            path=part.path, complete=part.complete, robot=robot, joint_names=joint_names,
+            bus_names=bus_names, cycles=decoder.cycles(), frames=decoder.frames(),
             events=decoder.events(), drives=decoder.drives, metadata=part.metadata,
             message_counts=dict(decoder.counts), partial_cycles=decoder.partial_cycles(), error=part.error)
     except (KeyError, ValueError, TypeError) as err:

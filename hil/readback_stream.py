@@ -77,6 +77,15 @@ class PartReader:
     def info(self) -> dict[str, str]:
         return self.metadata["hil.recording"]
 
+    def header(self) -> tuple[str, list[str], list[str]]:
+        """(robot, joint names, bus names) of the recording.
+        :raises RecordingError: the metadata lacks one or does not parse."""
+        info = self.info
+        try:
+            return info["robot"], json.loads(info["joint_names"]), json.loads(info["bus_names"])
+        except (KeyError, ValueError, TypeError) as err:
+            raise RecordingError(f"{self.path}: corrupt hil recording: {type(err).__name__}: {err}") from err
+
     def close(self) -> None:
         self._file.close()
 
@@ -182,14 +191,11 @@ class RunStream:
         self._part = PartReader(path)
         self.path = self._part.path
         self.metadata = dict(self._part.metadata)
-        info = self._part.info
         try:
-            self.robot = info["robot"]
-            self.joint_names: list[str] = json.loads(info["joint_names"])
-            self.bus_names: list[str] = json.loads(info["bus_names"])
-        except (KeyError, ValueError, TypeError) as err:
+            self.robot, self.joint_names, self.bus_names = self._part.header()
+        except RecordingError:
             self._part.close()
-            raise RecordingError(f"{self.path}: corrupt hil recording: {type(err).__name__}: {err}") from err
+            raise
         self.margin_cycles = margin_cycles
         self.pump_messages = pump_messages
         self.complete = True
