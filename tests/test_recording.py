@@ -17,7 +17,9 @@ from mcap.stream_reader import StreamReader
 from hil import mcap_schemas
 from hil.errors import RecordingError
 from hil.readback import read_recording
+from hil.record import JOINT_FIELDS
 from hil.recording import McapRecorder, estimate_cycle_bytes
+from hil.recording_encode import CycleEncoder
 
 from _hil_records import make_cycles, make_frames
 
@@ -165,6 +167,30 @@ def test_non_finite_values(tmp_path):
         assert mcap_schemas.validate(json.loads(m.data), json.loads(schema.data)) == []
     back = read_recording(tmp_path / "nan.mcap").cycles
     assert np.isnan(back["tau_meas"][1, 2]) and np.isnan(back["s"][2, 0]) and back["s"][1, 0] == cycles["s"][1, 0]
+
+
+@pytest.mark.parametrize("n_joints", [0, 1, 3, 7])
+def test_finite_cycles_are_templated_to_the_bytes_json_gives(n_joints):
+    """The fast path of healthy runs writes exactly what json.dumps writes: floats of every
+    magnitude (subnormal, huge, -0.0), 64-bit sequence numbers, log times before 1970, joint
+    names that need escaping or hold a %."""
+    rng = np.random.default_rng(n_joints)
+    names = [f'j{i} "%s" ü' for i in range(n_joints)]
+    enc = CycleEncoder(names, BUSES)
+    cycles = make_cycles(40, n_joints)
+    cycles["seq"] = rng.integers(0, 2**63, 40)
+    cycles["stamp_ns"] = rng.integers(-10**12, 2**62, 40)
+    cycles["t"] = rng.normal(size=40) * 1e3
+    cycles["overrun"] = rng.integers(0, 2, 40)
+    for name in JOINT_FIELDS:
+        shape = cycles[name].shape
+        cycles[name] = rng.normal(size=shape) * 10.0 ** rng.integers(-320, 300, size=shape)
+    if n_joints:
+        cycles["q"][0, 0] = -0.0
+    assert enc.cycle_messages(cycles) == enc._cycle_messages_json(cycles)
+    if n_joints:  # one non-finite value anywhere: the whole batch takes the json path
+        cycles["e"][5, 0] = np.nan
+        assert enc.cycle_messages(cycles) == enc._cycle_messages_json(cycles)
 
 
 def test_finish_is_idempotent_and_later_writes_are_counted(tmp_path):
