@@ -10,6 +10,11 @@ because on a shared 2-vCPU VM it moves them by 2-3x.
 Each scenario is run with every plant integrator asked for (default both): "rk4" (ISMC.md's
 RK4 on ABA, 40 ABA calls per 1 ms tick, what the plant emulator runs) and "ab4" (same 0.1 ms
 sub-step, RK4 start then Adams–Bashforth: 19 calls; accuracy in tests/test_arm.py).
+
+Beside each row, the floor of this stack in the same run: the integrator's ABA calls per tick
+at the cost of one bare ``pin.aba`` call, plus the controller's steps. No Python implementation
+that calls Pinocchio once per evaluation can be faster, so its ``ceiling_realtime_factor`` says
+what a target above it would take (compiled integration, not tuning).
 """
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ import time
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 
 from controller.base import Measurement
 from hil.bench_common import write_json
@@ -59,6 +65,26 @@ def _split(scenario: Any, controller: str | None, result: Any, integrator: str =
     return time.perf_counter() - t0, plant_s
 
 
+def aba_calls_per_tick(integrator: str, substeps: int) -> int:
+    """ABA evaluations of one held tick (virtual_bus.arm.ArmPlant.advance): four per RK4
+    sub-step; AB4 runs RK4 for the first three sub-steps of a hold, then one call each."""
+    if integrator == "ab4" and substeps > 3:
+        return 4 * 3 + (substeps - 3)
+    return 4 * substeps
+
+
+def bare_aba_us(scenario: Any, calls: int = 20_000) -> float:
+    """µs per ``pin.aba`` call on the scenario's plant at its initial state, nothing else in the loop."""
+    plant = build_plant(scenario)
+    model, data = plant.model.pinocchio_model, plant.model.pinocchio_model.createData()
+    q, dq, tau = plant.q, plant.dq, np.zeros(plant.n_joints)
+    aba = pin.aba
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        aba(model, data, q, dq, tau)
+    return 1e6 * (time.perf_counter() - t0) / calls
+
+
 def bench_sim(scenarios: tuple[str, ...] = DEFAULT_SCENARIOS, controller: str | None = None, duration_s: float = 5.0,
               repeat: int = 2, integrators: tuple[str, ...] = DEFAULT_INTEGRATORS) -> dict[str, Any]:
     rows = []
@@ -69,12 +95,17 @@ def bench_sim(scenarios: tuple[str, ...] = DEFAULT_SCENARIOS, controller: str | 
         best = min(runs, key=lambda r: r.wall_s)
         ctrl_s, plant_s = _split(s, controller, best, integrator)
         simulated = best.t.size * s.dt
+        substeps = int(np.ceil(s.dt / s.plant_substep_s - 1e-9))
+        calls = aba_calls_per_tick(integrator, substeps)
+        aba_us = bare_aba_us(s)
+        floor_us = calls * aba_us + 1e6 * ctrl_s / best.t.size
         rows.append({
             "scenario": s.name, "controller": best.controller, "integrator": integrator, "n_joints": s.n_joints,
             "simulated_s": simulated,
             "wall_s": best.wall_s, "wall_s_all": [r.wall_s for r in runs], "realtime_factor": simulated / best.wall_s,
             "controller_us_per_tick": 1e6 * ctrl_s / best.t.size, "plant_us_per_tick": 1e6 * plant_s / best.t.size,
-            "substeps_per_tick": int(np.ceil(s.dt / s.plant_substep_s - 1e-9)),
+            "substeps_per_tick": substeps, "aba_calls_per_tick": calls, "bare_aba_us": aba_us,
+            "floor_us_per_tick": floor_us, "ceiling_realtime_factor": 1e6 * s.dt / floor_us,
         })
     return {"bench": "sim", "machine": _machine(), "duration_s": duration_s, "repeat": repeat, "rows": rows}
 
@@ -84,11 +115,14 @@ def print_report(rep: dict[str, Any]) -> None:
     print(f"hil bench sim: {rep['duration_s']:g} s simulated per run, best of {rep['repeat']}; "
           f"{m['cpus']} CPUs, load average {m['loadavg_1m']:.2f}")
     print(f"{'scenario':<14}{'controller':<12}{'plant':<6}{'dof':>4}{'x real time':>13}{'wall [s]':>10}"
-          f"{'ctrl [us/tick]':>16}{'plant [us/tick]':>17}{'substeps':>10}")
+          f"{'ctrl [us/tick]':>16}{'plant [us/tick]':>17}{'substeps':>10}{'ABA/tick':>10}{'ceiling x':>11}")
     for r in rep["rows"]:
         print(f"{r['scenario']:<14}{r['controller']:<12}{r.get('integrator', 'rk4'):<6}{r['n_joints']:>4}"
               f"{r['realtime_factor']:>13.2f}{r['wall_s']:>10.2f}"
-              f"{r['controller_us_per_tick']:>16.1f}{r['plant_us_per_tick']:>17.1f}{r['substeps_per_tick']:>10}")
+              f"{r['controller_us_per_tick']:>16.1f}{r['plant_us_per_tick']:>17.1f}{r['substeps_per_tick']:>10}"
+              f"{r['aba_calls_per_tick']:>10}{r['ceiling_realtime_factor']:>11.1f}")
+    print("ceiling: the stack's floor in this run, ABA/tick bare pin.aba calls + the controller's steps, "
+          "nothing else")
 
 
 def _cmd(args: argparse.Namespace) -> int:

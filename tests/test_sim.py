@@ -209,5 +209,23 @@ def test_bench_sim_reports_the_split_for_each_integrator(capsys) -> None:
     assert [r["integrator"] for r in rep["rows"]] == ["rk4", "ab4"]
     for r in rep["rows"]:
         assert r["controller_us_per_tick"] > 0.0 and r["plant_us_per_tick"] > 0.0 and r["realtime_factor"] > 0.0
+        assert r["bare_aba_us"] > 0.0 and r["floor_us_per_tick"] > r["controller_us_per_tick"]
+    assert [r["aba_calls_per_tick"] for r in rep["rows"]] == [40, 19]
     print_report(rep)
     assert "ab4" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "ab4"])
+@pytest.mark.parametrize("substeps", [1, 3, 4, 10])
+def test_the_bench_floor_counts_the_aba_calls_the_plant_makes(monkeypatch, integrator, substeps) -> None:
+    import pinocchio
+
+    from hil.bench_sim import aba_calls_per_tick
+
+    plant = build_plant(load_scenario("arm3dof"))
+    plant.method = integrator
+    calls = []
+    real_aba = pinocchio.aba
+    monkeypatch.setattr(pinocchio, "aba", lambda *a: calls.append(1) or real_aba(*a))
+    plant.advance(np.array([0.5, -0.2, 0.1]), substeps * plant.substep_s)
+    assert len(calls) == aba_calls_per_tick(integrator, substeps)
