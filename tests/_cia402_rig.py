@@ -84,7 +84,7 @@ class DeviceRunner:
                             self.syncs += 1
                             self.last_state = self.plant(self.syncs)
                             self.group.set_state(*self.last_state)
-                            self.group.on_sync(now)
+                            self.group.on_sync(now, None, bytes(frame.data))
                         else:
                             self.group.handle(frame, now)
                     next_poll = self.group.poll(now)
@@ -120,7 +120,7 @@ class Stepper:
         self.host.send(msg(can_id, data))
         while (frame := self.device.recv(0.0)) is not None:
             if self.group.is_sync(frame):
-                self.group.on_sync(self.now)
+                self.group.on_sync(self.now, None, bytes(frame.data))
             else:
                 self.group.handle(frame, self.now)
 

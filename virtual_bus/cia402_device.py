@@ -163,8 +163,9 @@ class Cia402DeviceGroup:
                 drive.after_nmt(frame.command, before[drive], now)
         self._routes_valid = False
 
-    def on_sync(self, now: float, sampled: Callable[[], None] | None = None) -> None:
-        """Send the TPDOs sampled from set_state's state, then apply the latched RPDOs.
+    def on_sync(self, now: float, sampled: Callable[[], None] | None = None, data: bytes = b"") -> None:
+        """Send the TPDOs sampled from set_state's state, then apply the latched RPDOs; `data`
+        is the SYNC's payload (its counter, if it has one).
 
         Every drive's TPDOs go out first (in drive order, as before), then every drive applies
         its latched RPDOs: a drive's TPDOs never depend on another drive, so the frames and the
@@ -181,7 +182,8 @@ class Cia402DeviceGroup:
         # id, so every TPDO1 (0x18x) goes before any TPDO2 (0x28x); one bus client is one FIFO
         # at the hub, so the order is made here
         pending: list[tuple[int, bytes]] = []
-        synced = [drive for drive in self._drives if drive.sample_tpdos(lambda i, d: pending.append((i, d)))]
+        counter = data[0] if len(data) == 1 else None
+        synced = [drive for drive in self._drives if drive.sample_tpdos(lambda i, d: pending.append((i, d)), counter)]
         pending.sort(key=_by_id)
         for can_id, data in pending:
             self._send(can_id, data)

@@ -68,6 +68,10 @@ class EmulatedDrive:
         self.velocity_counts = 0
         self.error_code = 0
         self.sync_count = 0
+        #: 0x1019 as of the last PDO compile (> 1: SYNCs carry a counter), and the sync_count at
+        #: which each TPDO with a SYNC start value met its start (by PDO number)
+        self.sync_overflow = 0
+        self.tpdo_started: dict[int, int] = {}
         self.rpdo_latch: dict[int, bytes] = {}
         self.rpdo_time: dict[int, float] = {}
         self.master_heartbeat_time: float | None = None
@@ -125,6 +129,7 @@ class EmulatedDrive:
         if after == NmtState.OPERATIONAL and before != NmtState.OPERATIONAL:
             self.compile_pdos()
             self.sync_count = 0
+            self.tpdo_started.clear()
             self.rpdo_latch.clear()
             self.rpdo_time.clear()
         elif before == NmtState.OPERATIONAL and after != NmtState.OPERATIONAL:
@@ -156,8 +161,11 @@ class EmulatedDrive:
 
     def _act_on_write(self, index: int, subindex: int, od: cod.ODVariable, data: bytes) -> None:
         value = od.decode_raw(data)
-        if 0x1400 <= index <= 0x1BFF:
-            check_pdo_write(self.od, self._u, index, subindex, value)
+        if 0x1400 <= index <= 0x1BFF or index == Od.SYNC_COUNTER_OVERFLOW:
+            if index != Od.SYNC_COUNTER_OVERFLOW:
+                check_pdo_write(self.od, self._u, index, subindex, value)
+            elif value == 1 or value > 240:
+                raise SdoAbortedError(0x06090030)  # CiA 301: 0 or 2..240
             self.pdo_dirty = True
             self.on_pdo_change()
         elif index == Od.CONTROLWORD:
@@ -184,6 +192,8 @@ class EmulatedDrive:
         self.rpdos = tuple(compile_pdo(od, read, 0x1400, n) for n in range(4) if 0x1400 + n in od)
         self.tpdos = tuple(compile_pdo(od, read, 0x1800, n) for n in range(4) if 0x1800 + n in od)
         self._by_number = {p.number: p for p in self.rpdos}
+        self.sync_overflow = self._u(Od.SYNC_COUNTER_OVERFLOW) if Od.SYNC_COUNTER_OVERFLOW in od else 0
+        self.tpdo_started.clear()
         self.next_event.clear()
         self.pdo_dirty = False
         self.on_pdo_change()
@@ -222,13 +232,13 @@ class EmulatedDrive:
             return
         apply_generic(self, pdo, data)
 
-    def on_sync(self, send) -> None:
-        if self.sample_tpdos(send):
+    def on_sync(self, send, counter: int | None = None) -> None:
+        if self.sample_tpdos(send, counter):
             self.apply_latched()
 
-    def sample_tpdos(self, send) -> bool:
+    def sample_tpdos(self, send, counter: int | None = None) -> bool:
         """SYNC, first half: the synchronous TPDOs due now, sampled and sent; False when not
-        OPERATIONAL (then the SYNC is ignored altogether)."""
+        OPERATIONAL (then the SYNC is ignored altogether). `counter`: the SYNC's counter byte."""
         if self.nmt_state != NmtState.OPERATIONAL:
             return False
         if self.pdo_dirty:
@@ -237,7 +247,18 @@ class EmulatedDrive:
         count = self.sync_count
         for pdo in self.tpdos:
             trans_type = pdo.trans_type
-            if pdo.enabled and trans_type <= 240 and (trans_type == 0 or count % trans_type == 0):
+            if not pdo.enabled or trans_type > 240:
+                continue
+            if trans_type and pdo.sync_start and self.sync_overflow > 1 and counter is not None:
+                start = self.tpdo_started.get(pdo.number)
+                if start is None:  # waiting for the SYNC that counts as this PDO's first
+                    if counter != pdo.sync_start:
+                        continue
+                    start = self.tpdo_started[pdo.number] = count
+                due = (count - start) % trans_type == 0
+            else:
+                due = trans_type == 0 or count % trans_type == 0
+            if due:
                 send(pdo.cob_id, self.pack_tpdo(pdo))
         return True
 

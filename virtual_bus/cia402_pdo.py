@@ -43,6 +43,9 @@ class Pdo(NamedTuple):
     #: TPDO (struct pack, per entry a getter of the live value); RPDO (struct unpack_from,
     #: per entry the drive attribute it sets)
     fast: tuple[Callable[..., Any], tuple[Any, ...]] | None = None
+    #: TPDO: SYNC start value (sub 6): with the SYNC counter on, the SYNC whose counter equals
+    #: it is this PDO's first (0: counted from the drive's start, as without a counter)
+    sync_start: int = 0
 
 
 #: Objects whose value lives in the drive, not in the OD's data store (the read callback's
@@ -120,6 +123,7 @@ def compile_pdo(od: cod.ObjectDictionary, read: OdReader, comm_base: int, n: int
         entries=tuple(entries),
         nbytes=sum(e.bits for e, _ in entries) // 8,
         fast=compile_fast(tuple(entries), rx=comm_base == 0x1400),
+        sync_start=read(comm, 6) if 6 in od[comm] else 0,
     )
 
 

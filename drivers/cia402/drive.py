@@ -8,12 +8,10 @@ through `_send` (counters + frame sink); inbound, the only frames handed to
 every other frame it meets to the same decoder as the cyclic path. canopen thus provides SDO
 (expedited/segmented, abort codes), NMT commands, the object dictionary from the EDS and the
 PDO map writes, while the cyclic path (SYNC, RPDO1, TPDO1/2, EMCY, heartbeat) is our own lean code.
-Heartbeats both ways (the host's own, its consumer of the drives') are drivers/cia402/heartbeat.py,
-checked right after each drain of the receive queue.
-
-Start-up per drive (drivers/cia402/startup.py): device type, rated torque, CST mode, PDO
-mapping read back, heartbeat and watchdog settings over SDO; NMT start; then the 402 enable
-sequence. This module keeps the frame dispatch and the cycle.
+Heartbeats both ways are drivers/cia402/heartbeat.py, checked after each drain of the receive
+queue; start-up per drive (SDO configuration read back, NMT start, the 402 enable sequence) is
+drivers/cia402/startup.py; the SYNC counter that spreads the TPDO2s is drivers/cia402/sync.py.
+This module keeps the frame dispatch and the cycle.
 """
 from __future__ import annotations
 
@@ -32,6 +30,7 @@ from drivers.cia402.heartbeat import DEFAULT_HEARTBEAT_MS, HostHeartbeats
 from drivers.cia402.host_canopen import SDO_ATTEMPTS, DriveSdo, HostNetwork, HostNode
 from drivers.cia402.objects import DEFAULT_EDS_PATH, Cia402Joint
 from drivers.cia402.startup import PDO_NOT_VALID, check_bus_options, configure_drive, enable_all
+from drivers.cia402.sync import SyncProducer, tpdo2_start_values
 from drivers.cia402.statemachine import Controlword, State402, decode_state
 from drivers.cia402.status import on_emcy, on_heartbeat, on_state_change
 from drivers.errors import ConfigurationError, DriveError, ProtocolDecodeError
@@ -58,7 +57,8 @@ class Cia402Bus:
 
     heartbeat_ms: the drives' producer time 0x1017 (and the host's own period); heartbeat_timeout_ms:
     how long an active drive may be silent (None: 3 x heartbeat_ms; 0: off); lockstep_period_s:
-    the plant time one begin_cycle stands for in lockstep (None: the wall clock, as on real drives).
+    the plant time one begin_cycle stands for in lockstep (None: the wall clock, as on real drives);
+    sync_counter: 0x1019, the SYNC counter that spreads the drives' TPDO2s (0: SYNC without counter).
     """
 
     #: Per-transition timeout of the enable sequence (canopen p402 uses the same values).
@@ -80,9 +80,11 @@ class Cia402Bus:
         sync: str = "in_cycle",
         heartbeat_timeout_ms: int | None = None,
         lockstep_period_s: float | None = None,
+        sync_counter: int = 0,
     ) -> None:
         self._joints = tuple(joints)
         check_bus_options(name, self._joints, heartbeat_ms, master_node_id)
+        self._sync_producer = SyncProducer(sync_counter, bus=name)
         self.name = name
         self.joint_names = tuple(j.name for j in self._joints)
         self.counters = BusCounters()
@@ -136,6 +138,9 @@ class Cia402Bus:
         self.counters.frames_tx += 1
         if self._sink is not None:
             self._sink(msg, True)
+
+    def _send_sync(self) -> None:
+        self._send(codec.Broadcast.SYNC, self._sync_producer.next_payload())
 
     def _bump(self, key: str) -> None:
         self.counters.extra[key] = self.counters.extra.get(key, 0) + 1
@@ -236,8 +241,9 @@ class Cia402Bus:
             raise DriveError(f"bus {self.name}: configure() after configure() or start()")
         self._started = True
         try:
-            for i in range(len(self._joints)):
-                configure_drive(self._sdo[i], heartbeat_ms=self._heartbeat_ms, master_id=self._master_id)
+            for i, start in enumerate(tpdo2_start_values(len(self._joints))):
+                configure_drive(self._sdo[i], heartbeat_ms=self._heartbeat_ms, master_id=self._master_id,
+                                sync_counter=self._sync_producer.overflow, tpdo2_start=start)
                 self._status[i].lifecycle = DriveLifecycle.INACTIVE
         except BaseException:
             self.stop()
@@ -257,7 +263,8 @@ class Cia402Bus:
                 node.nmt.send_command(NmtCommand.START)
             self._maybe_heartbeat()
             enable_all(
-                self._sdo, self._rpdo_ids, deadline, send=self._send, on_statusword=self._on_statusword,
+                self._sdo, self._rpdo_ids, deadline, send=self._send, send_sync=self._send_sync,
+                on_statusword=self._on_statusword,
                 heartbeat=self._maybe_heartbeat, timeout_single=self.TIMEOUT_SWITCH_STATE_SINGLE,
                 timeout_fault=self.TIMEOUT_RESET_FAULT,
             )
@@ -291,7 +298,7 @@ class Cia402Bus:
             while (msg := self._bus.recv(0.0)) is not None:
                 self._on_frame(msg, cyclic=True)
             self._heartbeats.check(self._status)
-            self._send(codec.Broadcast.SYNC, b"")
+            self._send_sync()
             self._maybe_heartbeat()
             return
         self._sync()
@@ -312,7 +319,7 @@ class Cia402Bus:
         self._drain_late()
         self._heartbeats.check(self._status)
         self._reset_fresh()
-        self._send(codec.Broadcast.SYNC, b"")
+        self._send_sync()
 
     def collect(self, deadline: float) -> int:
         """Receive until every joint's TPDO1 of this cycle arrived or the deadline; count missing.
@@ -378,7 +385,7 @@ class Cia402Bus:
                         if step == 0 and self._status[i].lifecycle != DriveLifecycle.ACTIVE:
                             continue  # 0x0F would re-enable a drive in QUICK STOP ACTIVE
                         self._send(self._rpdo_ids[i], codec.encode_rpdo1(controlword, 0))
-                    self._send(codec.Broadcast.SYNC, b"")
+                    self._send_sync()
                 for node in self._nodes:
                     node.nmt.send_command(NmtCommand.ENTER_PRE_OPERATIONAL)
             except can.CanError:

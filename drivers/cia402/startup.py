@@ -39,8 +39,13 @@ def check_bus_options(name: str, joints: Sequence[Cia402Joint], heartbeat_ms: in
             )
 
 
-def configure_drive(sdo: DriveSdo, *, heartbeat_ms: int, master_id: int) -> None:
-    """Configure one drive, leaving it pre-operational and disabled; ConfigurationError names it."""
+def configure_drive(sdo: DriveSdo, *, heartbeat_ms: int, master_id: int, sync_counter: int = 0,
+                    tpdo2_start: int | None = None) -> None:
+    """Configure one drive, leaving it pre-operational and disabled; ConfigurationError names it.
+
+    sync_counter: 0x1019 (SYNC counter overflow value, 0 = SYNC without counter); tpdo2_start:
+    TPDO2's SYNC start value 0x1801:6 (drivers.cia402.sync), used with a counter.
+    """
     joint, node = sdo.joint, sdo.node
     node.nmt.send_command(NmtCommand.ENTER_PRE_OPERATIONAL)
     device_type = sdo.read(Od.DEVICE_TYPE)
@@ -58,7 +63,14 @@ def configure_drive(sdo: DriveSdo, *, heartbeat_ms: int, master_id: int) -> None
     sdo.write(Od.TARGET_TORQUE, 0, 0)
     if joint.max_torque_permille is not None:
         sdo.write(Od.MAX_TORQUE, 0, joint.max_torque_permille)
-    map_pdos(sdo)
+    if Od.SYNC_COUNTER_OVERFLOW in node.object_dictionary:
+        sdo.write(Od.SYNC_COUNTER_OVERFLOW, 0, sync_counter)
+    elif sync_counter:
+        raise ConfigurationError(
+            f"node {joint.node_id} ({joint.name}): its EDS has no 0x1019 (SYNC counter overflow value), "
+            f"so it cannot take the SYNC counter {sync_counter}: set the bus's sync_counter = 0"
+        )
+    map_pdos(sdo, tpdo2_start if sync_counter else None)
     sdo.write(Od.PRODUCER_HEARTBEAT_TIME, 0, heartbeat_ms)
     consumer = (master_id << 16) | joint.heartbeat_consumer_ms if joint.heartbeat_consumer_ms else 0
     sdo.write(Od.CONSUMER_HEARTBEAT_TIME, 1, consumer)
@@ -66,14 +78,18 @@ def configure_drive(sdo: DriveSdo, *, heartbeat_ms: int, master_id: int) -> None
         sdo.write(Od.ABORT_CONNECTION_OPTION, 0, joint.abort_connection_option)
 
 
-def map_pdos(sdo: DriveSdo) -> None:
-    """RPDO1/TPDO1/TPDO2 as the codec packs them, every other PDO disabled, all read back."""
+def map_pdos(sdo: DriveSdo, tpdo2_start: int | None = None) -> None:
+    """RPDO1/TPDO1/TPDO2 as the codec packs them, every other PDO disabled, all read back;
+    TPDO2 starting at the SYNC whose counter is tpdo2_start, if given."""
     joint, node = sdo.joint, sdo.node
     wanted = {
         ("rpdo", 1): (codec.RPDO1_MAPPING, codec.RPDO1_TRANSMISSION, joint.rpdo_watchdog_ms),
         ("tpdo", 1): (codec.TPDO1_MAPPING, codec.TPDO1_TRANSMISSION, None),
         ("tpdo", 2): (codec.TPDO2_MAPPING, codec.TPDO2_TRANSMISSION, None),
     }
+    if tpdo2_start is not None and 6 not in node.object_dictionary[Od.TPDO2_COMM]:
+        raise ConfigurationError(f"node {joint.node_id} ({joint.name}): its EDS has no 0x1801:6 (SYNC start "
+                                 "value), so its TPDO2s cannot be spread: set the bus's sync_counter = 0")
     with sdo.errors("PDO mapping write"):
         for kind, maps in (("rpdo", node.rpdo), ("tpdo", node.tpdo)):
             for number, pdo in maps.map.items():
@@ -85,11 +101,16 @@ def map_pdos(sdo: DriveSdo) -> None:
                     entries, pdo.trans_type, pdo.event_timer = spec
                     for entry in entries:
                         pdo.add_variable(entry.index, entry.subindex, entry.bits)
+                if (kind, number) == ("tpdo", 2):
+                    pdo.sync_start_value = tpdo2_start
                 pdo.save()
     for (kind, number), (entries, trans_type, event_timer) in wanted.items():
         base = 0x1400 if kind == "rpdo" else 0x1800
         cob = codec.cob_id(CobBase.RPDO1 if kind == "rpdo" else CobBase.TPDO1, joint.node_id) + (number - 1) * 0x100
         verify_pdo(sdo, f"{kind.upper()}{number}", base + number - 1, cob, trans_type, entries, event_timer)
+    if tpdo2_start is not None and (got := sdo.read(Od.TPDO2_COMM, 6)) != tpdo2_start:
+        raise ConfigurationError(f"node {joint.node_id} ({joint.name}): TPDO2's SYNC start value 0x1801:6 reads "
+                                 f"back as {got}, expected {tpdo2_start}")
 
 
 def verify_pdo(
@@ -128,6 +149,7 @@ def enable_all(
     deadline: float,
     *,
     send: Callable[[int, bytes], None],
+    send_sync: Callable[[], None],
     on_statusword: Callable[[int, int], None],
     heartbeat: Callable[[], None],
     timeout_single: float,
@@ -168,5 +190,5 @@ def enable_all(
                 )
             sent[i] = next_controlword(state, State402.OPERATION_ENABLED, sent[i])
             send(rpdo_ids[i], codec.encode_rpdo1(sent[i], 0))
-        send(codec.Broadcast.SYNC, codec.encode_sync())
+        send_sync()
         heartbeat()
