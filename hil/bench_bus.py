@@ -46,7 +46,8 @@ def cycle_frames(cfg: HilConfig, bus_name: str) -> list[FrameKind]:
     n = len(joints)
     bus = cfg.bus(bus_name)
     if joints[0].protocol == "cia402":
-        return [FrameKind("SYNC", False, 0, 1), FrameKind("RPDO1 cw+torque", False, 4, n),
+        sync = FrameKind("SYNC + counter", False, 1, 1) if bus.sync_counter else FrameKind("SYNC", False, 0, 1)
+        return [sync, FrameKind("RPDO1 cw+torque", False, 4, n),
                 FrameKind("TPDO1 pos+vel", False, 8, n), FrameKind("TPDO2 sw+torque", False, 4, n / TPDO2_EVERY)]
     from drivers.mit.codec import ReplyFlavour
     from drivers.mit.models import reply_flavour_for_model

@@ -106,7 +106,7 @@ def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any, *, io_sch
         return Cia402Bus(bus, cia402_joints(group), name=group.bus.name, frame_sink=frame_sink,
                          sync="ahead" if io_schedule == "overlapped" else "after_commands",
                          heartbeat_ms=group.bus.heartbeat_period_ms, heartbeat_timeout_ms=group.bus.heartbeat_timeout_ms,
-                         lockstep_period_s=lockstep_period_s)
+                         lockstep_period_s=lockstep_period_s, sync_counter=group.bus.sync_counter)
     from drivers.mit.drive import MitBus
 
     return MitBus(bus, mit_motors(group), name=group.bus.name, frame_sink=frame_sink, fd=group.bus.fd,

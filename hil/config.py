@@ -38,6 +38,9 @@ class BusConfig:
     #: CiA 402: the heartbeat period [ms] the host writes to every drive's 0x1017 and beats at
     #: itself; None = drivers.cia402.heartbeat.DEFAULT_HEARTBEAT_MS (100)
     heartbeat_ms: int | None = None
+    #: CiA 402: SYNC counter overflow value 0x1019 (0 = SYNC without counter); with a counter the
+    #: host spreads the drives' TPDO2s over the SYNCs (drivers/cia402/sync.py)
+    sync_counter: int = 0
 
     @property
     def heartbeat_period_ms(self) -> int:
@@ -191,10 +194,10 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
             raise root.error(f"joint[{i}].protocol", f"bus {j.bus} mixes protocols {sorted(protocols)}: use one protocol per bus")
     for i, b in enumerate(buses):
         mit = any(j.protocol != "cia402" for j in joints if j.bus == b.name)
-        for key in ("heartbeat_timeout_ms", "heartbeat_ms"):
-            if getattr(b, key) is not None and mit:
+        for key in ("heartbeat_timeout_ms", "heartbeat_ms", "sync_counter"):
+            if getattr(b, key) not in ((None, 0) if key == "sync_counter" else (None,)) and mit:
                 raise root.error(f"bus[{i}].{key}", f"bus {b.name} has no CiA 402 drives: MIT motors have no "
-                                 "heartbeat (remove the key)")
+                                 f"{'SYNC' if key == 'sync_counter' else 'heartbeat'} (remove the key)")
         for n, j in enumerate(joints):
             if j.bus == b.name and j.heartbeat_consumer_ms and j.heartbeat_consumer_ms <= b.heartbeat_period_ms:
                 raise root.error(f"joint[{n}].heartbeat_consumer_ms",
@@ -264,6 +267,8 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
 
 def _bus(t: Table) -> BusConfig:
     from drivers.cia402.heartbeat import DEFAULT_HEARTBEAT_MS, default_heartbeat_timeout_ms
+    from drivers.cia402.sync import check_sync_counter
+    from drivers.errors import ConfigurationError
 
     heartbeat_ms = None  # unset: DEFAULT_HEARTBEAT_MS
     if t.raw("heartbeat_ms", None) is not None:
@@ -286,7 +291,12 @@ def _bus(t: Table) -> BusConfig:
         options=t.table("options").data,
         heartbeat_timeout_ms=heartbeat_timeout_ms,
         heartbeat_ms=heartbeat_ms,
+        sync_counter=t.integer("sync_counter", 0, lo=0, hi=240),
     )
+    try:
+        check_sync_counter(cfg.name, cfg.sync_counter)
+    except ConfigurationError as err:
+        raise t.error("sync_counter", str(err)) from None
     t.finish()
     return cfg
 

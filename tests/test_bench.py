@@ -2,6 +2,8 @@
 benchmarks measure, they do not pass or fail on a shared machine's speed."""
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import tomllib
 from pathlib import Path
@@ -46,9 +48,12 @@ def test_bus_limits_match_the_frame_arithmetic() -> None:
     mit = bus_limit(load_config(CONFIGS / "arm3dof_mit.toml"))["can0"]
     assert mit["bits_per_cycle"] == 618
     assert mit["limit_hz"] == pytest.approx(1e6 / 618)
-    # CiA 402: SYNC 47 + 3 RPDO(4 B) 79 + 3 TPDO1(8 B) 111 + 0.3 TPDO2(4 B) 79 bits
-    cia = bus_limit(load_config(CONFIGS / "arm3dof.toml"))["can0"]
-    assert cia["bits_per_cycle"] == pytest.approx(47 + 3 * 79 + 3 * 111 + 0.3 * 79)
+    # CiA 402: SYNC with its counter byte 55 + 3 RPDO(4 B) 79 + 3 TPDO1(8 B) 111 + 0.3 TPDO2(4 B) 79 bits
+    cfg = load_config(CONFIGS / "arm3dof.toml")
+    cia = bus_limit(cfg)["can0"]
+    assert cia["bits_per_cycle"] == pytest.approx(55 + 3 * 79 + 3 * 111 + 0.3 * 79)
+    plain = dataclasses.replace(cfg, buses=(dataclasses.replace(cfg.buses[0], sync_counter=0),))
+    assert bus_limit(plain)["can0"]["bits_per_cycle"] == pytest.approx(47 + 3 * 79 + 3 * 111 + 0.3 * 79)
     fd = bus_limit(load_config(CONFIGS / "arm3dof_mit_fd.toml"))["can0"]
     assert fd["limit_hz"] > 2 * mit["limit_hz"]  # the data phase at 5 Mbit/s
     assert all(f["fd"] for f in fd["frames"])

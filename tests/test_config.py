@@ -44,6 +44,8 @@ def test_shipped_config_loads() -> None:
     ('bus = "can0"\nprotocol = "cia402"\nnode_id = 3', 'bus = "can9"\nprotocol = "cia402"\nnode_id = 3', "joint[2].bus", "no [[bus]] named 'can9'"),
     ("position_limits = [-3.0, 3.0]", "position_limits = [3.0, -3.0]", "joint[0].position_limits", "min < max"),
     ("decimation = 10", "decimation = 0", "telemetry.decimation", ">= 1"),
+    ("sync_counter = 10 ", "sync_counter = 15 ", "bus[0].sync_counter", "multiple of 10"),
+    ("sync_counter = 10 ", "sync_counter = 250 ", "bus[0].sync_counter", "<= 240"),
     ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["localhost"]', "telemetry.listen", "not a Zenoh endpoint"),
     ('name = "arm3dof"', 'name = "arm 3dof"', "robot.name", "Zenoh key chunk"),
     ('io_schedule = "overlapped"', 'io_schedule = "pipelined"', "controller.io_schedule", "sequential, overlapped"),
@@ -140,6 +142,13 @@ def test_mit_limits_must_lie_inside_the_motors_reply_range(tmp_path: Path, old: 
     with pytest.raises(ConfigError) as info:
         load_config(path)
     assert f": {field}: " in str(info.value) and words in str(info.value), str(info.value)
+
+
+def test_an_mit_bus_has_no_sync_counter(tmp_path: Path) -> None:
+    path = write(tmp_path, MIT_BASE.replace("bitrate = 1000000", "bitrate = 1000000\nsync_counter = 10", 1))
+    with pytest.raises(ConfigError, match=r": bus\[0\]\.sync_counter: bus can0 has no CiA 402 drives: MIT motors have no SYNC"):
+        load_config(path)
+    assert load_config(write(tmp_path, MIT_BASE.replace("bitrate = 1000000", "bitrate = 1000000\nsync_counter = 0", 1)))
 
 
 def test_shipped_mit_configs_fit_their_motors() -> None:

@@ -104,8 +104,10 @@ def _complete(snippet: dict) -> dict:
     """A snippet as a whole config: what it does not give comes from configs/arm3dof.toml; a
     snippet with buses but no joints gets the base joints on its first bus; a snippet with one
     joint and no bus is the template of every joint (names and node ids from the base), since
-    a bus carries one protocol."""
+    a bus carries one protocol; MIT joints take the base buses without their CiA 402 SYNC counter."""
     data = tomllib.loads(BASE_CONFIG.read_text())
+    if snippet.get("joint") and all(j.get("protocol") == "mit" for j in snippet["joint"]):
+        data["bus"] = [{k: v for k, v in b.items() if k != "sync_counter"} for b in data["bus"]]
     merged = {**data, **snippet}
     if "bus" in snippet and "joint" not in snippet:
         first = snippet["bus"][0]["name"]
