@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import ConfigError
+from hil.pacing import DEFAULT_SPIN_NS
 from hil.scenario import Scenario, load_scenario
 from hil.validate import Table, read_toml
 
@@ -91,6 +92,9 @@ class ControllerConfig:
     io_schedule: str = "sequential"
     #: share of the period the loop waits for feedback, from the cycle's start (realtime)
     collect_window: float = 0.9
+    #: realtime: how long before each deadline the loop stops sleeping and spins [µs]
+    #: (hil.pacing.DEFAULT_SPIN_NS: the CPU it burns is this times the rate)
+    wake_spin_us: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -224,6 +228,7 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
         params=params,
         io_schedule=schedule,
         collect_window=ctrl_t.number("collect_window", DEFAULT_COLLECT_WINDOW[schedule], lo=0.05, hi=1.0),
+        wake_spin_us=ctrl_t.number("wake_spin_us", DEFAULT_SPIN_NS / 1000.0, lo=0.0, hi=10000.0),
     )
     ctrl_t.finish()
 

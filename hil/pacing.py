@@ -12,8 +12,11 @@ import time
 from typing import Protocol
 
 #: The last stretch before a deadline is spun, not slept: the kernel wakes sleepers
-#: ~50-100 µs late here (FIELD_NOTES §8), spinning hits the deadline to the microsecond.
-DEFAULT_SPIN_NS = 200_000
+#: ~30-100 µs late here (FIELD_NOTES §8), and spinning takes most of that out. The spin is CPU
+#: burnt every period (200 µs at 1 kHz was a fifth of a core); on a VM under a CPU quota (this
+#: one: about 1.85 CPUs per 100 ms, docs/performance.md) that CPU is what gets the whole VM
+#: frozen at the end of a period, so the default covers the usual wake-up and no more.
+DEFAULT_SPIN_NS = 60_000
 
 
 class Pacer(Protocol):
@@ -94,9 +97,9 @@ class LockstepPacer:
         return self._base_unix + cycle * self.period_ns
 
 
-def make_pacer(clock: str, period_s: float) -> Pacer:
+def make_pacer(clock: str, period_s: float, *, spin_ns: int = DEFAULT_SPIN_NS) -> Pacer:
     if clock == "realtime":
-        return RealtimePacer(period_s)
+        return RealtimePacer(period_s, spin_ns=spin_ns)
     if clock == "lockstep":
         return LockstepPacer(period_s)
     raise ValueError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")

@@ -111,6 +111,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
         controller = NanAfter(controller, injected.nan_from_s)
     reference = scenario_reference(cfg.scenario).at
     rate = cfg.controller.rate_hz
+    spin_ns = int(cfg.controller.wake_spin_us * 1000)  # the pacer's, also in the recording
     n_cycles = None if opts.duration_s is None else int(round(opts.duration_s * rate))
     out = run_dir(cfg, opts.out_dir)
     mcap_path = out / "run.mcap"
@@ -118,6 +119,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                 "controller": cfg.controller.name, "clock": opts.clock, "rate_hz": str(rate),
                 "io_schedule": cfg.controller.io_schedule,
                 "hold_after_stall": "1",  # hil.supervisor.controller_step's rule since 2026-12-13
+                **({"wake_spin_us": str(spin_ns / 1000)} if opts.clock == "realtime" else {}),
                 "params": json.dumps(params_dict(controller)),
                 "faults": json.dumps(list(opts.faults))}  # injected controller faults: replay needs them
     recorder = RecorderSpec(path=str(mcap_path), robot=cfg.robot, joint_names=cfg.joint_names,
@@ -189,8 +191,9 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
             warnings.append(w)
         for w in warnings:
             sink.submit_event("warning", "realtime", w, time.time_ns())
+        pacer = make_pacer(opts.clock, 1.0 / rate, spin_ns=spin_ns)
         loop = ControlLoop(buses=cyclic, joint_map=JointMap(tuple(g.indices for g in groups)), controller=controller,
-                           reference=reference, supervisor=make_supervisor(cfg, injected), pacer=make_pacer(opts.clock, 1.0 / rate),
+                           reference=reference, supervisor=make_supervisor(cfg, injected), pacer=pacer,
                            sink=sink, frames=frames, n_joints=len(cfg.joints),
                            collect_timeout_s=LOCKSTEP_COLLECT_TIMEOUT_S, lockstep=opts.clock == "lockstep",
                            progress=opts.progress, soft_start_s=cfg.safety.soft_start_s, remote=remote,

@@ -191,6 +191,7 @@ def test_a_host_stall_of_the_whole_hil_is_ridden_out_and_replays(tmp_path: Path)
     held = (rec.cycles["flags"][after] & FLAG_HELD) != 0
     assert held.all(), list(zip(after, rec.cycles["missing"][after], held))
     assert replay(result["recording"]).identical
+    assert rec.metadata["hil.run"]["wake_spin_us"] == "60.0"  # the pacer's spin, from the config's default
 
 
 def test_stale_feedback_decays_toward_gravity_and_replays(tmp_path: Path) -> None:
