@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hil.config import HilConfig
-from hil.stats import schedule_stalls
+from hil.stats import quota_hint, schedule_stalls
 
 if TYPE_CHECKING:
     from hil.demo import DemoOptions
@@ -56,7 +56,8 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
         for i, name in enumerate(cfg.joint_names):
             joints.append({"name": name, "rms_err_ss": metrics["rms_err_ss"][i], "max_err_ss": metrics["max_err_ss"][i],
                            "tv_per_s": metrics["tv_per_s"][i], "K_mean_ss": metrics["K_mean_ss"][i]})
-    stalls = schedule_stalls(rec.cycles["t"], cfg.controller.rate_hz) if rec is not None and rec.cycles.size else None
+    stalls = schedule_stalls(rec.cycles["t"], cfg.controller.rate_hz, rec.cycles["stamp_ns"]) \
+        if rec is not None and rec.cycles.size else None
     loop = summary["loop"]
     bus = dict(summary["bus"])
     hub_loads = []
@@ -112,6 +113,8 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
         console.print(f"gaps   {stalls['skipped']} deadline(s) skipped in {stalls['stalls']} stall(s) of the loop, the "
                       f"longest {stalls['longest_s'] * 1e3:g} ms (before t = {stalls['longest_at_s']:.3f} s); "
                       "the schedule was kept")
+        if (hint := quota_hint(stalls)) is not None:
+            console.print(f"       {hint}")
     console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
     parts = len(result.get("recording_parts") or ())
     more = f" and {parts - 1} more part(s) (hil.recording_parts)" if parts > 1 else ""

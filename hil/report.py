@@ -22,7 +22,7 @@ import numpy as np
 from hil.errors import HilError
 from hil.report_bus import frame_seconds
 from hil.report_read import REPORT_FIELDS, ReportRun, read_for_report
-from hil.stats import schedule_stalls
+from hil.stats import quota_hint, schedule_stalls
 from hil.telemetry import LogLevel
 
 __all__ = ["PLOTS", "REPORT_FIELDS", "ReportRun", "frame_seconds", "make_report", "read_for_report"]
@@ -175,11 +175,13 @@ def make_report(recording: str | os.PathLike[str], out_dir: str | os.PathLike[st
     md += _table(("quantity", *(f"p{p:g}" for p in PERCENTILES), "max"),
                  [(field.removesuffix("_ns"), *timing[field].values()) for field in timing])
     line = f"Overruns: {int(c['overrun'].sum())} · cycles with missing feedback: {int((c['missing'] > 0).sum())}"
-    stalls = schedule_stalls(c["t"], float(run["rate_hz"])) if "rate_hz" in run else None
+    stalls = schedule_stalls(c["t"], float(run["rate_hz"]), c["stamp_ns"]) if "rate_hz" in run else None
     if stalls is not None and stalls["skipped"]:
         line += (f" · deadlines skipped in {stalls['stalls']} stall(s) of the loop: {stalls['skipped']} (the "
                  f"longest {stalls['longest_s'] * 1e3:g} ms, before t = {stalls['longest_at_s']:.3f} s)")
     md += [line, ""]
+    if (hint := quota_hint(stalls)) is not None:
+        md += [f"Stalls: {hint}.", ""]
     md += [f"## Bus load (bit rate: {rate_source})", ""]
     md += _table(("bus", "bitrate [bit/s]", "mean load [%]", f"max load per {bin_s * 1e3:g} ms [%]", "frames tx",
                   "frames rx"),

@@ -150,11 +150,12 @@ def test_stalls_are_counted_from_the_slots_and_reported(tmp_path):
     from hil.stats import schedule_stalls
 
     t = np.arange(10) * 1e-3
-    assert schedule_stalls(t, 1000.0) == {"skipped": 0, "stalls": 0, "longest_s": None, "longest_at_s": None}
+    assert schedule_stalls(t, 1000.0) == {"skipped": 0, "stalls": 0, "longest_s": None, "longest_at_s": None,
+                                          "quota": None}
     t[4:] += 0.002  # two slots lost after cycle 3
     t[7:] += 0.060  # sixty more after cycle 6
     assert schedule_stalls(t, 1000.0) == {"skipped": 62, "stalls": 2, "longest_s": pytest.approx(0.061),
-                                          "longest_at_s": pytest.approx(t[7])}
+                                          "longest_at_s": pytest.approx(t[7]), "quota": None}
 
     cycles = make_cycles(1000, len(JOINTS))
     cycles["t"][500:] += 0.045
@@ -167,3 +168,48 @@ def test_stalls_are_counted_from_the_slots_and_reported(tmp_path):
     assert result["stalls"]["skipped"] == 45 and result["stalls"]["longest_s"] == pytest.approx(0.046)
     text = (tmp_path / "r" / "report.md").read_text()
     assert "deadlines skipped in 1 stall(s) of the loop: 45 (the longest 46 ms, before t = 0.545 s)" in text
+
+
+def _stalled_schedule(resume_phases_ms: list[float], rate_hz: float = 1000.0) -> tuple[np.ndarray, np.ndarray]:
+    """Loop times and wall-clock deadlines of a run that loses 3 slots before each given phase of
+    successive 100 ms periods (one stall every 300 ms)."""
+    period_ns = int(1e9 / rate_hz)
+    epoch = 1_700_000_000_000_000_000  # a multiple of 100 ms
+    slots = []
+    k = 0
+    for i, phase in enumerate(resume_phases_ms):
+        resume = (i + 1) * 300 + int(round(phase))  # ms = slots at 1 kHz
+        slots.extend(range(k, resume - 3))
+        k = resume
+    slots.extend(range(k, k + 50))
+    slots = np.array(slots, dtype=np.int64)
+    return slots / rate_hz, epoch + slots * period_ns
+
+
+def test_stalls_that_end_at_one_phase_of_the_100ms_period_are_named_a_cpu_quota(tmp_path):
+    """A CPU quota (CFS bandwidth: 100 ms periods) freezes everything once it is used up, so the
+    stalls end where the period does, whatever the run; stalls at random times do not look so."""
+    from hil.stats import quota_hint, quota_pattern, schedule_stalls
+
+    rng = np.random.default_rng(5)
+    t, stamps = _stalled_schedule(list(80.0 + rng.uniform(-1.5, 1.5, 12)))
+    quota = schedule_stalls(t, 1000.0, stamps)["quota"]
+    assert quota["likely"] and quota["alignment"] > 0.95 and quota["phase_ms"] == pytest.approx(80.0, abs=1.0)
+    assert "CPU quota" in quota_hint(schedule_stalls(t, 1000.0, stamps))
+    t_random, stamps_random = _stalled_schedule(list(rng.uniform(0.0, 100.0, 12)))
+    random = schedule_stalls(t_random, 1000.0, stamps_random)
+    assert random["stalls"] == 12 and not random["quota"]["likely"] and quota_hint(random) is None
+    wrapped = quota_pattern(np.array([99, 1, 99.5, 0.5, 98.5, 1.5, 99.8, 0.2]) * 1e6 + 1e11)  # across the period's end
+    assert wrapped["likely"] and min(wrapped["phase_ms"], 100 - wrapped["phase_ms"]) < 1.0
+    assert quota_pattern(np.array([80e6, 80e6, 80e6, 80e6])) is None  # too few to judge
+
+    cycles = make_cycles(t.size, len(JOINTS))
+    cycles["t"], cycles["stamp_ns"] = t, stamps
+    path = tmp_path / "throttled.mcap"
+    with McapRecorder(path, robot="arm", joint_names=JOINTS, bus_names=BUSES,
+                      metadata={"controller": "ismc", "clock": "realtime", "rate_hz": "1000"}) as rec:
+        rec.write_cycles(cycles, make_frames(cycles, len(JOINTS), n_buses=2))
+    result = make_report(path, tmp_path / "r")
+    assert result["stalls"]["stalls"] == 12 and result["stalls"]["quota"]["likely"]
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "Stalls: the stalls end at the same point of the wall clock's 100 ms period (80 ms" in text
