@@ -288,6 +288,7 @@ def loop_numbers(result: Mapping[str, Any]) -> dict[str, Any]:
         "busy_us": {"p50": loop.get("busy_us_p50"), "p99": loop.get("busy_us_p99"), "p999": loop.get("busy_us_p999")},
         "exit_code": result.get("exit_code"), "stop_reason": result.get("stop_reason"),
         "bus_load": result.get("bus", {}).get("loads"),
+        "stalls": result.get("stalls"),  # hil.stats.schedule_stalls, with its CPU-quota test
     }
 
 

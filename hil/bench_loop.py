@@ -17,6 +17,7 @@ from typing import Any
 
 from hil.bench_common import (CYCLICTEST_INSTALL_HINT, Cyclictest, config_variant, loop_numbers, machine_info,
                               ratio, run_hil, write_json)
+from hil.stats import quota_hint
 
 #: the demo's config: CiA 402 at 1 kHz under the overlapped schedule (docs/performance.md)
 DEFAULT_CONFIG = str(Path(__file__).resolve().parent.parent / "configs" / "arm3dof.toml")
@@ -94,6 +95,8 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
             log(f"    loop late p50/p99/p99.9/max {_fmt(r['late_us'])} µs, missed {r['missed']}/{r['cycles']}, "
                 f"missing frames {r['missing_frames']}; cyclictest {_fmt(ct) if 'p99' in ct else ct or '-'}; "
                 f"p99 ratio {_num(r['p99_ratio_to_cyclictest'])}")
+            if quota_like(r):
+                log(f"    {quota_hint(r['stalls'])}")
             if completed(r):
                 runs[which].append(r)
                 break
@@ -120,6 +123,8 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
         "telemetry_recording_p999_cost": _median([c - 1.0 for c in cost_tail if c is not None]),
         "telemetry_recording_late_p99_cost": _median([c - 1.0 for c in late_cost if c is not None]),
         "on": on, "off": off, "runs": runs, "incomplete": incomplete,
+        # runs whose stalls had one phase in the 100 ms period: the machine's CPU quota, tripped
+        "quota_like_runs": sum(quota_like(r) for which in runs.values() for r in which),
         "targets": {
             "p99_ratio_to_cyclictest<=2": _le(on["p99_ratio_to_cyclictest"], 2.0),
             "miss_rate<=0.001": _le(on["miss_rate"], 0.001),
@@ -128,6 +133,12 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
     }
     report["targets"]["telemetry_recording_p99_cost<=0.10"] = _le(report["telemetry_recording_p99_cost"], 0.10)
     return report
+
+
+def quota_like(run: dict[str, Any]) -> bool:
+    """Did the run's stalls look like a CPU quota's (hil.stats.quota_pattern)?"""
+    quota = (run.get("stalls") or {}).get("quota")
+    return bool(quota and quota["likely"])
 
 
 def _pool(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -185,6 +196,10 @@ def print_loop_report(rep: dict[str, Any], log=print) -> None:
     m = rep["machine"]
     log(f"machine: {m['nproc']} CPU {m['cpu_model']}, kernel {m['kernel']} ({'PREEMPT_RT' if m['preempt_rt'] else 'no RT'}), "
         f"load {m['loadavg'][0]:.1f}")
+    if rep.get("quota_like_runs"):
+        n_runs = sum(len(v) for v in rep["runs"].values())
+        log(f"machine: in {rep['quota_like_runs']} of {n_runs} runs the loop's stalls ended at one phase of the 100 ms "
+            "period, a CPU quota's mark (docs/performance.md, 'The machine')")
     for which in ("on", "off"):
         p = rep[which]
         def med(key: str) -> str:

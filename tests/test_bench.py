@@ -12,7 +12,7 @@ import pytest
 
 from hil.bench_bus import bus_limit, cycle_frames, sustains
 from hil.bench_common import config_variant, dump_toml, histogram_percentiles, lost_slots
-from hil.bench_loop import completed
+from hil.bench_loop import completed, quota_like
 from hil.cli import main
 from hil.config import load_config
 
@@ -100,6 +100,12 @@ def test_a_loop_run_that_ended_on_a_safety_stop_is_not_a_measurement() -> None:
     assert not completed({"exit_code": 1, "stop_reason": None})
 
 
+def test_a_run_is_quota_like_only_when_its_stalls_shared_a_phase() -> None:
+    assert quota_like({"stalls": {"quota": {"likely": True, "alignment": 0.9, "phase_ms": 80.0, "p": 1e-6}}})
+    assert not quota_like({"stalls": {"quota": {"likely": False, "alignment": 0.3, "phase_ms": 10.0, "p": 0.4}}})
+    assert not quota_like({"stalls": {"quota": None}}) and not quota_like({"stalls": None}) and not quota_like({})
+
+
 def test_bench_loop_writes_the_report(tmp_path: Path) -> None:
     out = tmp_path / "loop.json"
     code = main(["bench", "loop", "--duration", "1.5", "--repeat", "1", "--priority", "0",
@@ -111,7 +117,9 @@ def test_bench_loop_writes_the_report(tmp_path: Path) -> None:
     assert rep["incomplete"] == [] and all(completed(r) for r in rep["runs"]["on"] + rep["runs"]["off"])
     assert 0.0 <= rep["miss_rate_beyond_machine"] <= rep["miss_rate"]
     run = rep["runs"]["on"][0]
-    assert {"late_us", "missed", "compute_us", "io_us", "busy_us", "cyclictest"} <= set(run)
+    assert {"late_us", "missed", "compute_us", "io_us", "busy_us", "cyclictest", "stalls"} <= set(run)
+    assert run["stalls"]["skipped"] >= 0 and rep["quota_like_runs"] == sum(
+        quota_like(r) for r in rep["runs"]["on"] + rep["runs"]["off"])
     assert run["busy_us"]["p99"] >= run["compute_us"]["p99"] > 0  # the whole cycle holds its compute
     assert set(run["late_us"]) == {"p50", "p99", "p999", "max"}
 
