@@ -62,9 +62,12 @@ def matching(wire: np.ndarray, expected: np.ndarray, shift: int) -> float:
 def tx_order(rec, cycle: int) -> list[int | str]:
     """The ids of one cycle's frames in the order the host handled them; "rx" for a received
     one. CiA 402's TPDO2 (every 10th SYNC, sent after the TPDO1s) may come in late at any
-    point of a cycle: it is left out, the order asserted is the cyclic one."""
+    point of a cycle, and the drives' heartbeats (0x701.., every 100 ms of plant time, whose
+    phase against the cycles follows how long the enable took) anywhere in one: both are left
+    out, the order asserted is the cyclic one."""
     f = rec.frames[rec.frames["cycle"] == cycle]
-    return [int(c) if t else "rx" for c, t in zip(f["can_id"], f["tx"]) if t or not 0x281 <= int(c) <= 0x2FF]
+    return [int(c) if t else "rx" for c, t in zip(f["can_id"], f["tx"])
+            if t or not (0x281 <= int(c) <= 0x2FF or 0x701 <= int(c) <= 0x77F)]
 
 
 @pytest.mark.parametrize("schedule,shift", [("sequential", 0), ("overlapped", 0)])
