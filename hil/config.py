@@ -77,6 +77,9 @@ IO_SCHEDULES = ("sequential", "overlapped")
 LOOP_DELAY_PERIODS = {"sequential": 1, "overlapped": 2}
 #: overlapped leaves the rest of the period to the compute that follows the collect
 DEFAULT_COLLECT_WINDOW = {"sequential": 0.9, "overlapped": 0.8}
+#: [[bus]] keys that only CiA 402 drives use: their value when unset, and what MIT motors lack
+_CIA402_BUS_KEYS = {"heartbeat_timeout_ms": (None, "heartbeat"), "heartbeat_ms": (None, "heartbeat"),
+                    "sync_counter": (0, "SYNC")}
 
 
 @dataclass(frozen=True)
@@ -198,10 +201,10 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
             raise root.error(f"joint[{i}].protocol", f"bus {j.bus} mixes protocols {sorted(protocols)}: use one protocol per bus")
     for i, b in enumerate(buses):
         mit = any(j.protocol != "cia402" for j in joints if j.bus == b.name)
-        for key in ("heartbeat_timeout_ms", "heartbeat_ms", "sync_counter"):
-            if getattr(b, key) not in ((None, 0) if key == "sync_counter" else (None,)) and mit:
+        for key, (unset, what) in _CIA402_BUS_KEYS.items():
+            if mit and getattr(b, key) != unset:
                 raise root.error(f"bus[{i}].{key}", f"bus {b.name} has no CiA 402 drives: MIT motors have no "
-                                 f"{'SYNC' if key == 'sync_counter' else 'heartbeat'} (remove the key)")
+                                 f"{what} (remove the key)")
         for n, j in enumerate(joints):
             if j.bus == b.name and j.heartbeat_consumer_ms and j.heartbeat_consumer_ms <= b.heartbeat_period_ms:
                 raise root.error(f"joint[{n}].heartbeat_consumer_ms",

@@ -185,8 +185,8 @@ class Cia402DeviceGroup:
         counter = data[0] if len(data) == 1 else None
         synced = [drive for drive in self._drives if drive.sample_tpdos(lambda i, d: pending.append((i, d)), counter)]
         pending.sort(key=_by_id)
-        for can_id, data in pending:
-            self._send(can_id, data)
+        for can_id, payload in pending:
+            self._send(can_id, payload)
         if sampled is not None:
             sampled()
         for drive in synced:

@@ -112,8 +112,7 @@ class EmulatedDrive:
             self.error_code = 0
             self.state = device_auto_transition(State402.NOT_READY_TO_SWITCH_ON)
         self._power_off_if_enabled()
-        self.pdo_dirty = True
-        self.on_pdo_change()
+        self._pdos_changed()
         self.rpdo_latch.clear()
         self.rpdo_time.clear()
         self.master_heartbeat_time = None
@@ -161,13 +160,13 @@ class EmulatedDrive:
 
     def _act_on_write(self, index: int, subindex: int, od: cod.ODVariable, data: bytes) -> None:
         value = od.decode_raw(data)
-        if 0x1400 <= index <= 0x1BFF or index == Od.SYNC_COUNTER_OVERFLOW:
-            if index != Od.SYNC_COUNTER_OVERFLOW:
-                check_pdo_write(self.od, self._u, index, subindex, value)
-            elif value == 1 or value > 240:
+        if 0x1400 <= index <= 0x1BFF:
+            check_pdo_write(self.od, self._u, index, subindex, value)
+            self._pdos_changed()
+        elif index == Od.SYNC_COUNTER_OVERFLOW:  # read when the PDOs are compiled
+            if value == 1 or value > 240:
                 raise SdoAbortedError(0x06090030)  # CiA 301: 0 or 2..240
-            self.pdo_dirty = True
-            self.on_pdo_change()
+            self._pdos_changed()
         elif index == Od.CONTROLWORD:
             self.controlword = value
             self._apply_controlword()
@@ -181,6 +180,11 @@ class EmulatedDrive:
             self.next_heartbeat = None  # produce at once with the new period
         elif index == Od.CONSUMER_HEARTBEAT_TIME:
             self.master_heartbeat_time = None  # armed by the first heartbeat received
+
+    def _pdos_changed(self) -> None:
+        """Recompile the PDOs before the next SYNC or RPDO, and have the group reroute."""
+        self.pdo_dirty = True
+        self.on_pdo_change()
 
     def _resolve(self, entry: MappingEntry) -> cod.ODVariable | None:
         """The variable `entry` maps in this drive's OD (virtual_bus/cia402_pdo.py)."""

@@ -30,9 +30,9 @@ from drivers.cia402.heartbeat import DEFAULT_HEARTBEAT_MS, HostHeartbeats
 from drivers.cia402.host_canopen import SDO_ATTEMPTS, DriveSdo, HostNetwork, HostNode
 from drivers.cia402.objects import DEFAULT_EDS_PATH, Cia402Joint
 from drivers.cia402.startup import PDO_NOT_VALID, check_bus_options, configure_drive, enable_all
-from drivers.cia402.sync import SyncProducer, tpdo2_start_values
 from drivers.cia402.statemachine import Controlword, State402, decode_state
 from drivers.cia402.status import on_emcy, on_heartbeat, on_state_change
+from drivers.cia402.sync import SyncProducer, tpdo2_start_values
 from drivers.errors import ConfigurationError, DriveError, ProtocolDecodeError
 
 __all__ = ["PDO_NOT_VALID", "SDO_ATTEMPTS", "SYNC_MODES", "Cia402Bus", "Cia402Joint"]
