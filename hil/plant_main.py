@@ -16,7 +16,8 @@ from hil.buses import close_all, device_group, group_joints, open_bus
 from hil.config import HilConfig
 from hil.errors import HilError
 from hil.scenario import Scenario
-from virtual_bus.arm import ArmPlant, ScenarioDisturbance
+from virtual_bus.arm import ArmPlant
+from virtual_bus.disturbance import ScenarioDisturbance
 from virtual_bus.emulator import EmulatedBus, Emulator, SilenceableBus
 
 
@@ -26,8 +27,9 @@ def scenario_reference(s: Scenario) -> Sinusoid:
                     phase=np.array(r.phase))
 
 
-def build_plant(s: Scenario) -> ArmPlant:
-    """The scenario's arm at q_d(0) + initial error, with its disturbance."""
+def build_plant(s: Scenario, *, native: bool | None = None) -> ArmPlant:
+    """The scenario's arm at q_d(0) + initial error, with its disturbance; ``native`` as
+    :class:`ArmPlant` takes it (None: the compiled sub-step loops where they are built)."""
     model = RobotModel.from_urdf(s.plant_urdf)
     ref0 = scenario_reference(s).at(0.0)
     q0 = ref0.q + np.array(s.initial_error)
@@ -36,7 +38,7 @@ def build_plant(s: Scenario) -> ArmPlant:
     disturbance = ScenarioDisturbance(amplitude=d.amplitude, omega0=d.omega0, omega_step=d.omega_step,
                                       phase_step=d.phase_step, step_torque=d.step_torque,
                                       step_time_s=d.step_time_s, n_joints=s.n_joints) if d.active else None
-    return ArmPlant(model, q0, dq0, substep_s=s.plant_substep_s, disturbance=disturbance)
+    return ArmPlant(model, q0, dq0, substep_s=s.plant_substep_s, disturbance=disturbance, native=native)
 
 
 def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str | None = None,

@@ -1,4 +1,9 @@
-"""ArmPlant: physics (energy, equilibrium, RK4 order), ZOH/sub-steps, disturbance, errors."""
+"""ArmPlant: physics (energy, equilibrium, RK4 order), ZOH/sub-steps, disturbance, errors.
+
+Every test runs on both backends: the Python sub-step loops and the compiled ones
+(virtual_bus.arm_native; skipped where they are not built). tests/test_arm_native.py compares
+the two directly.
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,10 +13,21 @@ import pytest
 
 import _analytic2dof as ana
 from controller.model import RobotModel
-from virtual_bus.arm import ArmPlant, ScenarioDisturbance
+from virtual_bus import arm_native
+from virtual_bus.arm import ArmPlant
+from virtual_bus.disturbance import ScenarioDisturbance
 from virtual_bus.errors import PlantError, VirtualBusError
 
 URDF = Path(__file__).resolve().parent.parent / "configs" / "urdf"
+
+
+@pytest.fixture(autouse=True, params=["python", "native"])
+def backend(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The plants a test builds use this backend (HIL_PLANT_NATIVE, read at construction)."""
+    if request.param == "native" and not arm_native.available():
+        pytest.skip("virtual_bus._arm_native is not built (no C++17 compiler when the package was installed)")
+    monkeypatch.setenv("HIL_PLANT_NATIVE", "1" if request.param == "native" else "0")
+    return request.param
 
 
 @pytest.fixture(scope="module")
@@ -242,10 +258,11 @@ def test_ab4_non_finite_result_raises_and_keeps_the_state(paper: RobotModel) -> 
 
 
 def test_cached_input_buffers_give_the_generic_path_bit_for_bit(paper: RobotModel) -> None:
-    """The ScenarioDisturbance fast path (input buffers cached per (h, n_sub), evicted past 8
-    keys) against the same disturbance as a plain callable (sampled instant by instant)."""
+    """The ScenarioDisturbance fast path of the Python loops (input buffers cached per (h, n_sub),
+    evicted past 8 keys) against the same disturbance as a plain callable (sampled instant by
+    instant, which the compiled loops leave to the Python ones)."""
     d = ScenarioDisturbance.ismc(2)
-    fast = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], disturbance=d, t0=4.99)
+    fast = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], disturbance=d, t0=4.99, native=False)
     slow = ArmPlant(paper, [0.3, 0.5], [1.0, -2.0], disturbance=lambda t: d(t), t0=4.99)
     for k in range(40):  # 13 distinct durations (> 8 cache entries), across the step at 5 s
         duration = 1e-3 * (1 + (k * 7) % 13) / 3
@@ -253,4 +270,4 @@ def test_cached_input_buffers_give_the_generic_path_bit_for_bit(paper: RobotMode
             plant.advance([0.5, -0.2], duration)
         np.testing.assert_array_equal(fast.q, slow.q)
         np.testing.assert_array_equal(fast.dq, slow.dq)
-    assert fast.t > 5.0
+    assert fast.t > 5.0 and fast.backend == slow.backend == "python"

@@ -17,7 +17,8 @@ from controller.model import RobotModel
 from controller.registry import CONTROLLERS, allowed_keys, make_controller, params_dict
 from controller.sliding import stable_phi
 from controller.trajectory import Sinusoid
-from virtual_bus.arm import ArmPlant, ScenarioDisturbance
+from virtual_bus.arm import ArmPlant
+from virtual_bus.disturbance import ScenarioDisturbance
 
 URDF = Path(__file__).resolve().parent.parent / "configs" / "urdf"
 SCALE = (0.8, 1.2)

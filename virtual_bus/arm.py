@@ -3,15 +3,15 @@
 Both the plant emulator (behind the virtual drives) and the offline simulator advance an
 :class:`ArmPlant` by one control period at a time with the torque held (zero-order hold), in
 sub-steps of at most ``substep_s`` (0.1 ms by default, ISMC.md). The disturbance enters as
-τ − D(t), evaluated at each RK4 stage time; a :class:`ScenarioDisturbance` is sampled for a
-whole interval in one vectorised call so the inner loop is only four ABA calls and a few
-array operations per sub-step.
+τ − D(t), evaluated at each RK4 stage time; a :class:`ScenarioDisturbance`
+(virtual_bus.disturbance) is sampled for a whole interval in one vectorised call so the inner
+loop is only four ABA calls and a few array operations per sub-step. Where the compiled loops
+are built (virtual_bus.arm_native) the sub-steps run there, on the same stage inputs.
 """
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from functools import lru_cache
 from itertools import cycle, islice
 
@@ -19,70 +19,11 @@ import numpy as np
 import pinocchio as pin
 
 from controller.model import RobotModel
+from virtual_bus import arm_native
+from virtual_bus.disturbance import ScenarioDisturbance
 from virtual_bus.errors import PlantError
 
 Disturbance = Callable[[float], np.ndarray]
-
-
-@dataclass(frozen=True)
-class ScenarioDisturbance:
-    """D_i(t) = amplitude·sin((omega0 + omega_step·i)·t + phase_step·i) + step_torque·[t ≥ step_time_s].
-
-    ISMC.md's disturbance: amplitude 1, omega0 2, omega_step 0.5, phase_step 1, step 0.5 N·m at 5 s.
-    """
-
-    amplitude: float
-    omega0: float
-    omega_step: float
-    phase_step: float
-    step_torque: float
-    step_time_s: float
-    n_joints: int
-
-    def __post_init__(self) -> None:
-        for name in ("amplitude", "omega0", "omega_step", "phase_step", "step_torque", "step_time_s"):
-            value = getattr(self, name)
-            if not math.isfinite(value):
-                raise PlantError(f"disturbance {name} must be finite, got {value}")
-        if self.n_joints < 1:
-            raise PlantError(f"disturbance n_joints must be >= 1, got {self.n_joints}")
-        index = np.arange(self.n_joints, dtype=float)
-        object.__setattr__(self, "_omega", self.omega0 + self.omega_step * index)
-        object.__setattr__(self, "_phase", self.phase_step * index)
-
-    @classmethod
-    def ismc(cls, n_joints: int) -> ScenarioDisturbance:
-        """The disturbance of ISMC.md's scenarios."""
-        return cls(1.0, 2.0, 0.5, 1.0, 0.5, 5.0, n_joints)
-
-    def __call__(self, t: float) -> np.ndarray:
-        """D(t) [N·m] per joint."""
-        step = self.step_torque if t >= self.step_time_s else 0.0
-        return self.amplitude * np.sin(self._omega * t + self._phase) + step
-
-    def sample(self, times: np.ndarray) -> np.ndarray:
-        """D at many instants at once: shape (len(times), n_joints)."""
-        times = np.asarray(times, dtype=float)[:, None]
-        step = np.where(times >= self.step_time_s, self.step_torque, 0.0)
-        return self.amplitude * np.sin(times * self._omega + self._phase) + step
-
-    def inputs_into(self, tau: np.ndarray, times: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """``out[k] = τ − D(times[k])``, bit for bit ``tau - self.sample(times)``, in place.
-
-        The plant's hot path (one call per advance): the same operations in the same order as
-        :meth:`sample`, without its temporaries. Finite times give finite values (the
-        parameters are checked finite), so the caller need not check them again.
-        """
-        np.multiply(times[:, None], self._omega, out=out)
-        out += self._phase
-        np.sin(out, out=out)
-        np.multiply(self.amplitude, out, out=out)
-        if times[-1] >= self.step_time_s:  # times ascend: the step is on for some or all of them
-            if times[0] >= self.step_time_s:
-                out += self.step_torque
-            else:
-                out += np.where(times[:, None] >= self.step_time_s, self.step_torque, 0.0)
-        return np.subtract(tau, out, out=out)
 
 
 @lru_cache(maxsize=8)
@@ -156,9 +97,15 @@ class ArmPlant:
         disturbance: Disturbance | None = None,
         t0: float = 0.0,
         method: str = "rk4",
+        native: bool | None = None,
     ) -> None:
         """``method``: "rk4" (classical RK4, four ABA calls per sub-step) or "ab4" (see
-        :meth:`_integrate_ab4`: RK4 start, then one ABA call per sub-step)."""
+        :meth:`_integrate_ab4`: RK4 start, then one ABA call per sub-step).
+        ``native``: run the sub-steps in the compiled loops (virtual_bus.arm_native); None = when
+        they are built and HIL_PLANT_NATIVE is not 0, True = required, False = Python.
+
+        :raises PlantError: bad sub-step, t0, method; ``native=True`` without the compiled loops.
+        """
         if not (math.isfinite(substep_s) and substep_s > 0.0):
             raise PlantError(f"substep_s must be finite and > 0, got {substep_s}")
         if not math.isfinite(t0):
@@ -166,7 +113,7 @@ class ArmPlant:
         self.model = model
         self.n_joints = model.n_joints
         self.substep_s = float(substep_s)
-        self.disturbance = disturbance
+        self._disturbance = disturbance
         self._pin_model = model.pinocchio_model
         self._pin_data = model.pinocchio_model.createData()
         self._q = _as_vector("q0", q0, self.n_joints)
@@ -191,6 +138,27 @@ class ArmPlant:
         self._input_cache: dict[tuple[float, int], tuple[np.ndarray, np.ndarray, list]] = {}
         self._input_buf = np.empty((0, n))
         self._input_triples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        module = arm_native.native_module() if native is None else (arm_native._native if native else None)
+        if native and module is None:
+            raise PlantError("the compiled plant loops (virtual_bus._arm_native) are not built: "
+                             "install a C++17 compiler and reinstall the package (uv sync --reinstall-package hil)")
+        if disturbance is not None and type(disturbance) is not ScenarioDisturbance:
+            if native:
+                raise PlantError("the compiled plant loops take no disturbance but ScenarioDisturbance")
+            module = None  # any other callable is evaluated by the Python loops
+        self._native = module
+        self._native_model = None if module is None else arm_native.native_model(self._pin_model, module, disturbance)
+        self._native_out = np.zeros((2, n))
+
+    @property
+    def backend(self) -> str:
+        """"native" (compiled sub-step loops) or "python"."""
+        return "python" if self._native is None else "native"
+
+    @property
+    def disturbance(self) -> Disturbance | None:
+        """D(t) the plant subtracts from τ (fixed at construction: the compiled loops hold a copy)."""
+        return self._disturbance
 
     @property
     def t(self) -> float:
@@ -218,9 +186,9 @@ class ArmPlant:
 
     def disturbance_at(self, t: float) -> np.ndarray:
         """D(t) as the plant applies it (zeros without a disturbance)."""
-        if self.disturbance is None:
+        if self._disturbance is None:
             return np.zeros(self.n_joints)
-        return np.asarray(self.disturbance(t), dtype=float)
+        return np.asarray(self._disturbance(t), dtype=float)
 
     def advance_to(self, t_target: float, tau: Sequence[float] | np.ndarray) -> None:
         """Hold τ from the current time until ``t_target``.
@@ -252,13 +220,17 @@ class ArmPlant:
             return
         n_sub = max(1, math.ceil(duration / self.substep_s - 1e-9))
         h = duration / n_sub
-        inputs = self._stage_inputs(tau, h, n_sub)
         if method is not None and method not in INTEGRATORS:
             raise PlantError(f"method must be one of {', '.join(INTEGRATORS)}, got {method!r}")
-        if (method or self.method) == "ab4" and n_sub > 3:
-            final = self._integrate_ab4(self._q, self._dq, tau, inputs, h, n_sub)
+        ab4 = (method or self.method) == "ab4" and n_sub > 3
+        if self._native is not None:
+            final = self._integrate_native(tau, h, n_sub, ab4)
         else:
-            final = self._integrate(self._q, self._dq, tau, inputs, h, n_sub)
+            inputs = self._stage_inputs(tau, h, n_sub)
+            if ab4:
+                final = self._integrate_ab4(self._q, self._dq, tau, inputs, h, n_sub)
+            else:
+                final = self._integrate(self._q, self._dq, tau, inputs, h, n_sub)
         if not _finite(final):
             q, dq = final[0], final[1]
             raise PlantError(
@@ -305,6 +277,16 @@ class ArmPlant:
         if inputs is self._input_buf:
             return self._input_triples
         return [(inputs[2 * k], inputs[2 * k + 1], inputs[2 * k + 2]) for k in range(n_sub)]
+
+    def _integrate_native(self, tau: np.ndarray, h: float, n_sub: int, ab4: bool) -> np.ndarray:
+        """The same sub-steps and stage inputs in the compiled loops; returns the final [q, v]
+        (a reused buffer)."""
+        run = self._native.ab4 if ab4 else self._native.rk4
+        try:
+            run(self._native_model, self._q, self._dq, tau, self._t, h, n_sub, self._native_out)
+        except ValueError as err:
+            raise PlantError(f"ABA failed at t={self._t:.6f} s: {err}") from err
+        return self._native_out
 
     def _integrate(
         self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, inputs: np.ndarray | None, h: float, n_sub: int

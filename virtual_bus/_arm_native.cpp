@@ -1,0 +1,367 @@
+// Compiled sub-step loops of virtual_bus.arm.ArmPlant (optional; the Python loops are the fallback).
+//
+// Why: a 1 ms hold is 40 ABA calls (RK4) or 19 (AB4) at 0.1 ms sub-steps, and in Python the
+// arithmetic between the calls costs more than the calls. Here the same stages on Pinocchio's
+// own ABA (header-only: this module's own copy) run without returning to Python, and so does
+// the stage inputs' τ − D(t), for no disturbance or ISMC.md's (other disturbances keep the
+// Python loops). The Pinocchio model is rebuilt from the Python model's joints, placements,
+// inertias, armature and gravity (virtual_bus.arm_native.describe), so no C++ object crosses
+// the boundary and the module does not link against the installed Pinocchio libraries.
+//
+// Functions (all arrays C-contiguous float64; errors raise ValueError):
+//   model(kinds: str, params: buffer, gravity: buffer) -> capsule
+//       kinds: comma-separated Pinocchio joint short names (JointModelRZ, ...), one per joint;
+//       params: 30 numbers per joint: parent, rotation (9, row-major), translation (3), axis (3),
+//       mass, lever (3), rotational inertia about the centre of mass (9), armature;
+//       gravity: 6 numbers (linear, angular).
+//   disturbance(model, amplitude, omega, phase, step_torque, step_time) -> None
+//       ISMC.md's D_i(t) = amplitude·sin(omega_i·t + phase_i) + step_torque·[t ≥ step_time]
+//       (virtual_bus.disturbance.ScenarioDisturbance), subtracted from τ at every stage instant.
+//   aba(model, q, v, tau, out) -> None                        one ABA, for tests
+//   rk4(model, q, v, tau, t0, h, n_sub, out) -> finite        classical RK4, n_sub sub-steps of h
+//   ab4(model, q, v, tau, t0, h, n_sub, out) -> finite        RK4 for three sub-steps, then AB4
+//       τ held from t0; out: 2 × n, the final [q, v]; the result says whether it is finite.
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <memory>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <pinocchio/multibody.hpp>
+#include <pinocchio/algorithm/aba.hpp>
+
+namespace {
+
+constexpr const char* kCapsule = "virtual_bus._arm_native.model";
+constexpr Py_ssize_t kParamsPerJoint = 30;
+
+using Vector = Eigen::VectorXd;
+using Map = Eigen::Map<Eigen::VectorXd>;
+using ConstMap = Eigen::Map<const Eigen::VectorXd>;
+
+struct Plant {
+  pinocchio::Model model;
+  pinocchio::Data data;
+  int n;
+  Vector a1, a2, a3, a4, qs, vs, q, v;
+  std::vector<Vector> hist_v, hist_a;  // Adams–Bashforth ring, four slots
+  std::vector<double> u;               // τ − D at the 2·n_sub + 1 stage instants, row-major
+  bool disturbed = false;
+  double amplitude = 0.0, step_torque = 0.0, step_time = 0.0;
+  Vector omega, phase;
+
+  explicit Plant(const pinocchio::Model& m)
+      : model(m), data(m), n(static_cast<int>(m.nv)), a1(n), a2(n), a3(n), a4(n), qs(n), vs(n), q(n), v(n),
+        hist_v(4, Vector(n)), hist_a(4, Vector(n)) {}
+
+  // u rows: τ − D(t0 + j·h/2), j = 0..2·n_sub, in numpy's order of operations
+  // (ScenarioDisturbance.inputs_into: times·ω + φ, sin, ·amplitude, + step, τ − that).
+  void stage_inputs(const double* tau, double t0, double h, Py_ssize_t n_sub) {
+    const Py_ssize_t rows = 2 * n_sub + 1;
+    u.resize(static_cast<size_t>(rows * n));
+    const double half = 0.5 * h;
+    for (Py_ssize_t j = 0; j < rows; ++j) {
+      double* row = u.data() + j * n;
+      if (!disturbed) {
+        std::copy(tau, tau + n, row);
+        continue;
+      }
+      const double t = t0 + half * static_cast<double>(j);
+      const double step = t >= step_time ? step_torque : 0.0;
+      for (int i = 0; i < n; ++i) row[i] = tau[i] - (amplitude * std::sin(t * omega[i] + phase[i]) + step);
+    }
+  }
+
+  ConstMap row(Py_ssize_t j) const { return ConstMap(u.data() + j * n, n); }
+
+  template <typename U>
+  const Vector& accel(const Vector& qq, const Vector& vv, const U& u) {
+    return pinocchio::aba(model, data, qq, vv, u, pinocchio::Convention::LOCAL);
+  }
+
+  // One classical RK4 sub-step of q̈ = ABA(q, q̇, u), u at the start, middle and end; a1 is
+  // left holding the first stage (AB4 keeps it as f at the sub-step's start).
+  void rk4_substep(const ConstMap& u0, const ConstMap& um, const ConstMap& u1, double h) {
+    const double hh = 0.5 * h, h2_4 = 0.25 * h * h, h2_2 = 0.5 * h * h, h2_6 = h * h / 6.0, h6 = h / 6.0;
+    a1 = accel(q, v, u0);
+    qs = q + hh * v;
+    vs = v + hh * a1;
+    a2 = accel(qs, vs, um);
+    qs = q + hh * v + h2_4 * a1;
+    vs = v + hh * a2;
+    a3 = accel(qs, vs, um);
+    qs = q + h * v + h2_2 * a2;
+    vs = v + h * a3;
+    a4 = accel(qs, vs, u1);
+    q += h * v + h2_6 * (a1 + a2 + a3);
+    v += h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
+  }
+};
+
+Plant* plant_of(PyObject* capsule) {
+  return static_cast<Plant*>(PyCapsule_GetPointer(capsule, kCapsule));  // sets TypeError if not ours
+}
+
+void destroy(PyObject* capsule) {
+  delete static_cast<Plant*>(PyCapsule_GetPointer(capsule, kCapsule));
+}
+
+// A float64 C-contiguous buffer of exactly `count` numbers (writable if asked), released on scope exit.
+class Buffer {
+ public:
+  Buffer() = default;
+  Buffer(const Buffer&) = delete;
+  Buffer& operator=(const Buffer&) = delete;
+  ~Buffer() {
+    if (held_) PyBuffer_Release(&view_);
+  }
+
+  bool get(PyObject* obj, const char* name, Py_ssize_t count, bool writable) {
+    const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &view_, flags) != 0) return false;
+    held_ = true;
+    if (view_.itemsize != 8 || view_.format == nullptr || std::strcmp(view_.format, "d") != 0) {
+      PyErr_Format(PyExc_ValueError, "%s must be float64", name);
+      return false;
+    }
+    if (count >= 0 && view_.len != count * 8) {
+      PyErr_Format(PyExc_ValueError, "%s must have %zd values, got %zd", name, count, view_.len / 8);
+      return false;
+    }
+    return true;
+  }
+
+  double* data() const { return static_cast<double*>(view_.buf); }
+  Py_ssize_t size() const { return view_.len / 8; }
+
+ private:
+  Py_buffer view_{};
+  bool held_ = false;
+};
+
+bool joint_model(const std::string& kind, const double* axis, pinocchio::JointModel& out) {
+  using namespace pinocchio;
+  const Eigen::Vector3d a(axis[0], axis[1], axis[2]);
+  if (kind == "JointModelRX") out = JointModelRX();
+  else if (kind == "JointModelRY") out = JointModelRY();
+  else if (kind == "JointModelRZ") out = JointModelRZ();
+  else if (kind == "JointModelPX") out = JointModelPX();
+  else if (kind == "JointModelPY") out = JointModelPY();
+  else if (kind == "JointModelPZ") out = JointModelPZ();
+  else if (kind == "JointModelRevoluteUnaligned") out = JointModelRevoluteUnaligned(a);
+  else if (kind == "JointModelPrismaticUnaligned") out = JointModelPrismaticUnaligned(a);
+  else return false;
+  return true;
+}
+
+PyObject* py_model(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
+  if (nargs != 3 || !PyUnicode_Check(args[0])) {
+    PyErr_SetString(PyExc_TypeError, "model(kinds: str, params, gravity)");
+    return nullptr;
+  }
+  const char* kinds_text = PyUnicode_AsUTF8(args[0]);
+  if (kinds_text == nullptr) return nullptr;
+  std::vector<std::string> kinds;
+  std::stringstream split(kinds_text);
+  for (std::string item; std::getline(split, item, ',');) kinds.push_back(item);
+  const Py_ssize_t n = static_cast<Py_ssize_t>(kinds.size());
+  Buffer params, gravity;
+  if (n < 1) {
+    PyErr_SetString(PyExc_ValueError, "the model needs at least one joint");
+    return nullptr;
+  }
+  if (!params.get(args[1], "params", n * kParamsPerJoint, false) || !gravity.get(args[2], "gravity", 6, false))
+    return nullptr;
+  pinocchio::Model model;
+  for (Py_ssize_t j = 0; j < n; ++j) {
+    const double* p = params.data() + j * kParamsPerJoint;
+    const double parent = p[0];
+    if (!(parent >= 0.0 && parent <= static_cast<double>(j) && parent == std::floor(parent))) {
+      PyErr_Format(PyExc_ValueError, "joint %zd: parent %g is not an earlier joint", j + 1, parent);
+      return nullptr;
+    }
+    pinocchio::JointModel joint;
+    if (!joint_model(kinds[j], p + 13, joint)) {
+      PyErr_Format(PyExc_ValueError, "joint %zd: unsupported joint type %s", j + 1, kinds[j].c_str());
+      return nullptr;
+    }
+    Eigen::Matrix3d rotation, inertia;
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) {
+        rotation(r, c) = p[1 + 3 * r + c];
+        inertia(r, c) = p[20 + 3 * r + c];
+      }
+    const pinocchio::SE3 placement(rotation, Eigen::Vector3d(p[10], p[11], p[12]));
+    const auto id = model.addJoint(static_cast<pinocchio::JointIndex>(parent), joint, placement,
+                                   "joint" + std::to_string(j + 1));
+    model.appendBodyToJoint(id, pinocchio::Inertia(p[16], Eigen::Vector3d(p[17], p[18], p[19]), inertia),
+                            pinocchio::SE3::Identity());
+    model.armature[model.joints[id].idx_v()] = p[29];
+  }
+  const double* g = gravity.data();
+  model.gravity = pinocchio::Motion(Eigen::Vector3d(g[0], g[1], g[2]), Eigen::Vector3d(g[3], g[4], g[5]));
+  auto plant = std::make_unique<Plant>(model);
+  PyObject* capsule = PyCapsule_New(plant.get(), kCapsule, destroy);
+  if (capsule != nullptr) plant.release();
+  return capsule;
+}
+
+// Common argument checks: model, q and v (n each), τ (n), out (the last argument).
+struct Call {
+  Plant* plant = nullptr;
+  Buffer q, v, tau, out;
+};
+
+bool parse(PyObject* const* args, Py_ssize_t nargs, Py_ssize_t expected, Py_ssize_t out_rows, Call& call) {
+  if (nargs != expected) {
+    PyErr_Format(PyExc_TypeError, "expected %zd arguments, got %zd", expected, nargs);
+    return false;
+  }
+  call.plant = plant_of(args[0]);
+  if (call.plant == nullptr) return false;
+  const Py_ssize_t n = call.plant->n;
+  return call.q.get(args[1], "q", n, false) && call.v.get(args[2], "v", n, false) &&
+         call.tau.get(args[3], "tau", n, false) && call.out.get(args[nargs - 1], "out", out_rows * n, true);
+}
+
+bool finite_number(PyObject* arg, const char* name, double& value) {
+  value = PyFloat_AsDouble(arg);
+  if (value == -1.0 && PyErr_Occurred()) return false;
+  if (!std::isfinite(value)) {
+    PyErr_Format(PyExc_ValueError, "%s must be finite, got %g", name, value);
+    return false;
+  }
+  return true;
+}
+
+// t0, h > 0 and n_sub >= 1 of rk4/ab4; loads q, v and the stage inputs into the plant.
+bool start_hold(PyObject* const* args, Call& call, Py_ssize_t& n_sub) {
+  double t0 = 0.0, h = 0.0;
+  if (!finite_number(args[4], "t0", t0) || !finite_number(args[5], "h", h)) return false;
+  n_sub = PyLong_AsSsize_t(args[6]);
+  if (n_sub == -1 && PyErr_Occurred()) return false;
+  if (!(h > 0.0) || n_sub < 1) {
+    PyErr_Format(PyExc_ValueError, "need h > 0 and n_sub >= 1, got h=%g, n_sub=%zd", h, n_sub);
+    return false;
+  }
+  Plant& p = *call.plant;
+  p.q = ConstMap(call.q.data(), p.n);
+  p.v = ConstMap(call.v.data(), p.n);
+  p.stage_inputs(call.tau.data(), t0, h, n_sub);
+  return true;
+}
+
+PyObject* finish(Call& call) {
+  Plant& p = *call.plant;
+  Map out(call.out.data(), 2 * p.n);
+  out.head(p.n) = p.q;
+  out.tail(p.n) = p.v;
+  return PyBool_FromLong(out.allFinite() ? 1 : 0);
+}
+
+PyObject* py_disturbance(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
+  if (nargs != 6) {
+    PyErr_SetString(PyExc_TypeError, "disturbance(model, amplitude, omega, phase, step_torque, step_time)");
+    return nullptr;
+  }
+  Plant* p = plant_of(args[0]);
+  if (p == nullptr) return nullptr;
+  Buffer omega, phase;
+  double amplitude = 0.0, step_torque = 0.0, step_time = 0.0;
+  if (!finite_number(args[1], "amplitude", amplitude) || !omega.get(args[2], "omega", p->n, false) ||
+      !phase.get(args[3], "phase", p->n, false) || !finite_number(args[4], "step_torque", step_torque) ||
+      !finite_number(args[5], "step_time", step_time))
+    return nullptr;
+  p->omega = ConstMap(omega.data(), p->n);
+  p->phase = ConstMap(phase.data(), p->n);
+  p->amplitude = amplitude;
+  p->step_torque = step_torque;
+  p->step_time = step_time;
+  p->disturbed = true;
+  Py_RETURN_NONE;
+}
+
+PyObject* py_aba(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
+  Call call;
+  if (!parse(args, nargs, 5, 1, call)) return nullptr;
+  Plant& p = *call.plant;
+  p.q = ConstMap(call.q.data(), p.n);
+  p.v = ConstMap(call.v.data(), p.n);
+  Map(call.out.data(), p.n) = p.accel(p.q, p.v, ConstMap(call.tau.data(), p.n));
+  Py_RETURN_NONE;
+}
+
+PyObject* py_rk4(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
+  Call call;
+  Py_ssize_t n_sub = 0;
+  if (!parse(args, nargs, 8, 2, call) || !start_hold(args, call, n_sub)) return nullptr;
+  Plant& p = *call.plant;
+  const double h = PyFloat_AsDouble(args[5]);
+  for (Py_ssize_t k = 0; k < n_sub; ++k) p.rk4_substep(p.row(2 * k), p.row(2 * k + 1), p.row(2 * k + 2), h);
+  return finish(call);
+}
+
+PyObject* py_ab4(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
+  Call call;
+  Py_ssize_t n_sub = 0;
+  if (!parse(args, nargs, 8, 2, call) || !start_hold(args, call, n_sub)) return nullptr;
+  Plant& p = *call.plant;
+  const double h = PyFloat_AsDouble(args[5]);
+  const Py_ssize_t start = n_sub < 3 ? n_sub : 3;
+  for (Py_ssize_t k = 0; k < start; ++k) {  // RK4 start; its first stages are the history
+    p.hist_v[k] = p.v;
+    p.rk4_substep(p.row(2 * k), p.row(2 * k + 1), p.row(2 * k + 2), h);
+    p.hist_a[k] = p.a1;
+  }
+  const double w0 = h * 55.0 / 24.0, w1 = h * -59.0 / 24.0, w2 = h * 37.0 / 24.0, w3 = h * -9.0 / 24.0;
+  for (Py_ssize_t k = start; k < n_sub; ++k) {  // x += h/24 (55 f_k − 59 f_k−1 + 37 f_k−2 − 9 f_k−3)
+    const int s0 = k % 4, s1 = (k + 3) % 4, s2 = (k + 2) % 4, s3 = (k + 1) % 4;
+    p.hist_v[s0] = p.v;
+    p.hist_a[s0] = p.accel(p.q, p.v, p.row(2 * k));
+    p.q += w0 * p.hist_v[s0] + w1 * p.hist_v[s1] + w2 * p.hist_v[s2] + w3 * p.hist_v[s3];
+    p.v += w0 * p.hist_a[s0] + w1 * p.hist_a[s1] + w2 * p.hist_a[s2] + w3 * p.hist_a[s3];
+  }
+  return finish(call);
+}
+
+// C++ exceptions (Pinocchio's argument checks, allocation) become ValueError / MemoryError.
+template <PyObject* (*F)(PyObject*, PyObject* const*, Py_ssize_t)>
+PyObject* guarded(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  try {
+    return F(self, args, nargs);
+  } catch (const std::bad_alloc&) {
+    return PyErr_NoMemory();
+  } catch (const std::exception& err) {
+    PyErr_SetString(PyExc_ValueError, err.what());
+    return nullptr;
+  }
+}
+
+#define HIL_METHOD(name, fn, doc) \
+  {name, reinterpret_cast<PyCFunction>(reinterpret_cast<void (*)()>(guarded<fn>)), METH_FASTCALL, doc}
+
+PyMethodDef kMethods[] = {
+    HIL_METHOD("model", py_model,
+               "model(kinds, params, gravity) -> capsule: a Pinocchio model rebuilt from its description"),
+    HIL_METHOD("disturbance", py_disturbance,
+               "disturbance(model, amplitude, omega, phase, step_torque, step_time): ISMC.md's D(t)"),
+    HIL_METHOD("aba", py_aba,
+               "aba(model, q, v, tau, out): one forward-dynamics call (for tests)"),
+    HIL_METHOD("rk4", py_rk4,
+               "rk4(model, q, v, tau, t0, h, n_sub, out) -> finite: classical RK4 over the sub-steps"),
+    HIL_METHOD("ab4", py_ab4,
+               "ab4(model, q, v, tau, t0, h, n_sub, out) -> finite: RK4 for three sub-steps, then Adams-Bashforth 4"),
+    {nullptr, nullptr, 0, nullptr}};
+
+PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "_arm_native",
+                       "Compiled RK4 / AB4 sub-step loops on Pinocchio's ABA (see virtual_bus/arm_native.py).", -1,
+                       kMethods};
+
+}  // namespace
+
+PyMODINIT_FUNC PyInit__arm_native() { return PyModule_Create(&kModule); }
