@@ -53,6 +53,8 @@ class SimOptions:
       the default and what the plant emulator runs) or "ab4" (same sub-step, RK4 start then
       Adams–Bashforth: 19 instead of 40 ABA calls per 1 ms tick; per-tick difference from RK4
       ~1e-11 rad/s; accuracy against RK4 in tests/test_arm.py and tests/test_sim.py).
+    native: the plant's sub-steps in the compiled loops (virtual_bus.arm_native): None = where
+      they are built, False = the Python loops (same numbers to rounding), True = required.
     """
 
     duration_s: float | None = None
@@ -63,6 +65,7 @@ class SimOptions:
     torque_limit: float | Sequence[float] | None = None
     substep_s: float | None = None
     integrator: str = "rk4"
+    native: bool | None = None
 
     def __post_init__(self) -> None:
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
@@ -227,7 +230,10 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
     except ControllerError:
         pass  # build_controller below names the unknown controller
     ctrl = build_controller(s, name, params_in)
-    plant = build_plant(s)
+    try:
+        plant = build_plant(s, native=opts.native)
+    except VirtualBusError as err:
+        raise SimError(str(err)) from err
     if opts.substep_s is not None:
         plant.substep_s = float(opts.substep_s)
     plant.method = opts.integrator
@@ -242,9 +248,8 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
     dq_quantum = _per_joint("dq_quantum", opts.dq_quantum, n) if np.any(np.asarray(opts.dq_quantum)) else None
     tau_quantum = _per_joint("tau_quantum", opts.tau_quantum, n) if np.any(np.asarray(opts.tau_quantum)) else None
 
-    rows = {key: np.full((ticks, n), np.nan) for key in ("q", "q_d", "e", "s", "k", "integral", "tau")}
-    q_rows, qd_rows, tau_rows = rows["q"], rows["q_d"], rows["tau"]
-    e_rows, s_rows, k_rows, i_rows = rows["e"], rows["s"], rows["k"], rows["integral"]
+    tau_rows = np.full((ticks, n), np.nan)
+    measured, states = [], []  # per tick: fresh arrays (a controller's state is immutable), stacked once at the end
     t_axis = np.arange(ticks) * dt
     refs = reference.table(t_axis)  # the same numbers as reference.at(t) tick by tick
     neg_limit = -limit
@@ -270,8 +275,8 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
         tau_cmd = tau_rows[k]  # np.clip(tau_ctrl, -limit, limit), without its Python wrapper
         maximum(tau_ctrl, neg_limit, out=tau_cmd)
         minimum(tau_cmd, limit, out=tau_cmd)
-        q_rows[k], qd_rows[k] = q, ref.q
-        e_rows[k], s_rows[k], k_rows[k], i_rows[k] = state.e, state.s, state.k, state.integral
+        measured.append(q)
+        states.append(state)
         if pending:
             pending.append(tau_cmd)
             tau_cmd = pending.pop(0)
@@ -281,15 +286,30 @@ def run_sim(scenario: Scenario | str, controller: str | None = None, overrides: 
             failure, done = f"plant diverged: {err}", k + 1
             break
     wall = time.perf_counter() - started
-    series = {key: value[:done] for key, value in rows.items()}
+    series = _series(measured, states, refs[:done], tau_rows[:done], n)
     result = SimResult(
         scenario=s.name, controller=name, label=label or name, params=params_dict(ctrl), dt=dt, t=t_axis[:done],
-        options={**opts.to_dict(), "substep_s": plant.substep_s, "integrator": plant.method, "torque_limit": [float(x) for x in limit]},
+        options={**opts.to_dict(), "substep_s": plant.substep_s, "integrator": plant.method,
+                 "plant_backend": plant.backend, "torque_limit": [float(x) for x in limit]},
         wall_s=wall, failure=failure, **series,
     )
     if metrics:
         object.__setattr__(result, "metrics", sim_metrics(result, s.steady_after_s))
     return result
+
+
+def _series(measured: list[np.ndarray], states: list[Any], refs: Sequence[Any], tau: np.ndarray,
+            n: int) -> dict[str, np.ndarray]:
+    """The run's per-tick rows as (ticks, n) arrays; a tick that failed before its state has NaN."""
+    def stack(rows: list[np.ndarray]) -> np.ndarray:
+        out = np.full((tau.shape[0], n), np.nan)
+        if rows:
+            out[:len(rows)] = rows
+        return out
+
+    return {"q": stack(measured), "q_d": stack([r.q for r in refs]), "e": stack([st.e for st in states]),
+            "s": stack([st.s for st in states]), "k": stack([st.k for st in states]),
+            "integral": stack([st.integral for st in states]), "tau": tau}
 
 
 def sim_metrics(result: SimResult, steady_after_s: float) -> dict[str, Any]:

@@ -201,18 +201,26 @@ def test_ab4_integrator_is_as_accurate_as_rk4_in_closed_loop(paper) -> None:
         SimOptions(integrator="euler")
 
 
-def test_bench_sim_reports_the_split_for_each_integrator(capsys) -> None:
+def test_bench_sim_reports_the_split_for_each_integrator_and_backend(capsys) -> None:
     """A smoke run of `hil bench sim` (numbers are measurements, never asserted on)."""
     from hil.bench_sim import bench_sim, print_report
+    from virtual_bus import arm_native
 
     rep = bench_sim(("paper2dof",), None, 0.02, 1)
-    assert [r["integrator"] for r in rep["rows"]] == ["rk4", "ab4"]
+    backends = ["native", "python"] if arm_native.available() else ["python"]
+    assert [(r["integrator"], r["plant_backend"]) for r in rep["rows"]] == [
+        (i, b) for i in ("rk4", "ab4") for b in backends]
+    assert rep["skipped_backends"] == ([] if arm_native.available() else ["native"])
     for r in rep["rows"]:
         assert r["controller_us_per_tick"] > 0.0 and r["plant_us_per_tick"] > 0.0 and r["realtime_factor"] > 0.0
-        assert r["bare_aba_us"] > 0.0 and r["floor_us_per_tick"] > r["controller_us_per_tick"]
-    assert [r["aba_calls_per_tick"] for r in rep["rows"]] == [40, 19]
+        assert r["bare_aba_us"] > 0.0 and r["bare_hold_us"] > 0.0
+        assert r["floor_us_per_tick"] > r["controller_us_per_tick"]
+        assert ("speedup_vs_python" in r) == (r["plant_backend"] == "native")
+    assert {r["integrator"]: r["aba_calls_per_tick"] for r in rep["rows"]} == {"rk4": 40, "ab4": 19}
     print_report(rep)
     assert "ab4" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="unknown plant backend"):
+        bench_sim(("paper2dof",), None, 0.02, 1, backends=("cuda",))
 
 
 @pytest.mark.parametrize("integrator", ["rk4", "ab4"])
@@ -222,7 +230,7 @@ def test_the_bench_floor_counts_the_aba_calls_the_plant_makes(monkeypatch, integ
 
     from hil.bench_sim import aba_calls_per_tick
 
-    plant = build_plant(load_scenario("arm3dof"))
+    plant = build_plant(load_scenario("arm3dof"), native=False)  # the Python loops call pin.aba
     plant.method = integrator
     calls = []
     real_aba = pinocchio.aba
