@@ -7,6 +7,8 @@ rounding, across the disturbance's step; and the errors a caller can make.
 """
 from __future__ import annotations
 
+import shutil
+import sysconfig
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +23,20 @@ from virtual_bus.errors import PlantError
 
 URDF = Path(__file__).resolve().parent.parent / "configs" / "urdf"
 
-pytestmark = pytest.mark.skipif(
+built = pytest.mark.skipif(
     not arm_native.available(), reason="virtual_bus._arm_native is not built (no C++17 compiler at install)")
+
+def test_the_compiled_loops_are_built_wherever_a_compiler_is() -> None:
+    """The extension is optional (setup.py), so a broken build would otherwise pass unnoticed:
+    every other test here would skip and the plant would quietly run its Python loops."""
+    compiler = (sysconfig.get_config_var("CXX") or "c++").split()[0]
+    headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    if shutil.which(compiler) is None or not headers.is_file():
+        pytest.skip(f"no C++ compiler ({compiler}) or Python headers here: the Python loops are expected")
+    assert arm_native.available(), (
+        f"{compiler} and {headers} are here but virtual_bus._arm_native was not built: "
+        "`uv sync --reinstall-package hil -v` shows the compiler's error")
+
 
 UNALIGNED_URDF = """<?xml version="1.0"?>
 <robot name="mixed">
@@ -55,11 +69,13 @@ def _native_aba_matches(model: pin.Model, samples: int = 100) -> None:
         np.testing.assert_array_equal(out, pin.aba(model, data, q, v, tau))
 
 
+@built
 @pytest.mark.parametrize("urdf", sorted(p.name for p in URDF.glob("*.urdf")))
 def test_native_aba_is_pinocchios_bit_for_bit_on_every_shipped_urdf(urdf: str) -> None:
     _native_aba_matches(RobotModel.from_urdf(URDF / urdf).pinocchio_model)
 
 
+@built
 def test_native_aba_covers_unaligned_axes_prismatic_joints_armature_and_gravity(tmp_path: Path) -> None:
     path = tmp_path / "mixed.urdf"
     path.write_text(UNALIGNED_URDF)
@@ -71,6 +87,7 @@ def test_native_aba_covers_unaligned_axes_prismatic_joints_armature_and_gravity(
     _native_aba_matches(model)
 
 
+@built
 @pytest.mark.parametrize("method", ["rk4", "ab4"])
 def test_native_holds_give_the_python_loops_numbers_to_rounding(method: str) -> None:
     """2 s of 1 ms holds under a varying torque, across ISMC.md's step at 5 s."""
@@ -89,6 +106,7 @@ def test_native_holds_give_the_python_loops_numbers_to_rounding(method: str) -> 
     np.testing.assert_allclose(native.dq, python.dq, rtol=1e-9, atol=1e-12)
 
 
+@built
 def test_no_disturbance_and_odd_durations_match_too() -> None:
     """Sub-step counts 1..13 (the realtime emulator's variable holds) without a disturbance."""
     model = RobotModel.from_urdf(URDF / "paper2dof.urdf")
@@ -102,6 +120,7 @@ def test_no_disturbance_and_odd_durations_match_too() -> None:
     np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-11)
 
 
+@built
 def test_other_disturbances_use_the_python_loops_and_the_switch_is_honoured(monkeypatch: pytest.MonkeyPatch) -> None:
     model = RobotModel.from_urdf(URDF / "paper2dof.urdf")
     assert ArmPlant(model, [0.0, 0.0], [0.0, 0.0], disturbance=lambda t: np.zeros(2)).backend == "python"
@@ -115,6 +134,7 @@ def test_other_disturbances_use_the_python_loops_and_the_switch_is_honoured(monk
         ArmPlant(model, [0.0, 0.0], [0.0, 0.0], native=True)
 
 
+@built
 def test_bad_arguments_are_named() -> None:
     module = arm_native.native_module()
     handle = arm_native.native_model(RobotModel.from_urdf(URDF / "paper2dof.urdf").pinocchio_model, module)
@@ -139,6 +159,7 @@ def test_bad_arguments_are_named() -> None:
         module.model("JointModelRZ,JointModelRZ", np.r_[np.zeros(30), [5.0], np.zeros(29)], np.zeros(6))
 
 
+@built
 def test_a_non_finite_hold_is_refused_and_keeps_the_state() -> None:
     model = RobotModel.from_urdf(URDF / "paper2dof.urdf")
     plant = ArmPlant(model, [0.3, 0.5], [0.0, 0.0], native=True)

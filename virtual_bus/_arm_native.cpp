@@ -101,6 +101,29 @@ struct Plant {
     q += h * v + h2_6 * (a1 + a2 + a3);
     v += h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
   }
+
+  void rk4(Py_ssize_t n_sub, double h) {
+    for (Py_ssize_t k = 0; k < n_sub; ++k) rk4_substep(row(2 * k), row(2 * k + 1), row(2 * k + 2), h);
+  }
+
+  // RK4 for the first three sub-steps (their first stages start the history), then
+  // x += h/24 (55 f_k − 59 f_k−1 + 37 f_k−2 − 9 f_k−3) with f = (q̇, q̈): one ABA per sub-step.
+  void ab4(Py_ssize_t n_sub, double h) {
+    const Py_ssize_t start = n_sub < 3 ? n_sub : 3;
+    for (Py_ssize_t k = 0; k < start; ++k) {
+      hist_v[k] = v;
+      rk4_substep(row(2 * k), row(2 * k + 1), row(2 * k + 2), h);
+      hist_a[k] = a1;
+    }
+    const double w0 = h * 55.0 / 24.0, w1 = h * -59.0 / 24.0, w2 = h * 37.0 / 24.0, w3 = h * -9.0 / 24.0;
+    for (Py_ssize_t k = start; k < n_sub; ++k) {
+      const int s0 = static_cast<int>(k % 4), s1 = (s0 + 3) % 4, s2 = (s0 + 2) % 4, s3 = (s0 + 1) % 4;
+      hist_v[s0] = v;
+      hist_a[s0] = accel(q, v, row(2 * k));
+      q += w0 * hist_v[s0] + w1 * hist_v[s1] + w2 * hist_v[s2] + w3 * hist_v[s3];
+      v += w0 * hist_a[s0] + w1 * hist_a[s1] + w2 * hist_a[s2] + w3 * hist_a[s3];
+    }
+  }
 };
 
 Plant* plant_of(PyObject* capsule) {
@@ -240,8 +263,8 @@ bool finite_number(PyObject* arg, const char* name, double& value) {
 }
 
 // t0, h > 0 and n_sub >= 1 of rk4/ab4; loads q, v and the stage inputs into the plant.
-bool start_hold(PyObject* const* args, Call& call, Py_ssize_t& n_sub) {
-  double t0 = 0.0, h = 0.0;
+bool start_hold(PyObject* const* args, Call& call, Py_ssize_t& n_sub, double& h) {
+  double t0 = 0.0;
   if (!finite_number(args[4], "t0", t0) || !finite_number(args[5], "h", h)) return false;
   n_sub = PyLong_AsSsize_t(args[6]);
   if (n_sub == -1 && PyErr_Occurred()) return false;
@@ -296,36 +319,14 @@ PyObject* py_aba(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   Py_RETURN_NONE;
 }
 
-PyObject* py_rk4(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
+// rk4(...) and ab4(...): the hold's arguments checked and loaded, the sub-steps, the result.
+template <void (Plant::*Integrate)(Py_ssize_t, double)>
+PyObject* py_hold(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   Call call;
   Py_ssize_t n_sub = 0;
-  if (!parse(args, nargs, 8, 2, call) || !start_hold(args, call, n_sub)) return nullptr;
-  Plant& p = *call.plant;
-  const double h = PyFloat_AsDouble(args[5]);
-  for (Py_ssize_t k = 0; k < n_sub; ++k) p.rk4_substep(p.row(2 * k), p.row(2 * k + 1), p.row(2 * k + 2), h);
-  return finish(call);
-}
-
-PyObject* py_ab4(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
-  Call call;
-  Py_ssize_t n_sub = 0;
-  if (!parse(args, nargs, 8, 2, call) || !start_hold(args, call, n_sub)) return nullptr;
-  Plant& p = *call.plant;
-  const double h = PyFloat_AsDouble(args[5]);
-  const Py_ssize_t start = n_sub < 3 ? n_sub : 3;
-  for (Py_ssize_t k = 0; k < start; ++k) {  // RK4 start; its first stages are the history
-    p.hist_v[k] = p.v;
-    p.rk4_substep(p.row(2 * k), p.row(2 * k + 1), p.row(2 * k + 2), h);
-    p.hist_a[k] = p.a1;
-  }
-  const double w0 = h * 55.0 / 24.0, w1 = h * -59.0 / 24.0, w2 = h * 37.0 / 24.0, w3 = h * -9.0 / 24.0;
-  for (Py_ssize_t k = start; k < n_sub; ++k) {  // x += h/24 (55 f_k − 59 f_k−1 + 37 f_k−2 − 9 f_k−3)
-    const int s0 = k % 4, s1 = (k + 3) % 4, s2 = (k + 2) % 4, s3 = (k + 1) % 4;
-    p.hist_v[s0] = p.v;
-    p.hist_a[s0] = p.accel(p.q, p.v, p.row(2 * k));
-    p.q += w0 * p.hist_v[s0] + w1 * p.hist_v[s1] + w2 * p.hist_v[s2] + w3 * p.hist_v[s3];
-    p.v += w0 * p.hist_a[s0] + w1 * p.hist_a[s1] + w2 * p.hist_a[s2] + w3 * p.hist_a[s3];
-  }
+  double h = 0.0;
+  if (!parse(args, nargs, 8, 2, call) || !start_hold(args, call, n_sub, h)) return nullptr;
+  (call.plant->*Integrate)(n_sub, h);
   return finish(call);
 }
 
@@ -352,9 +353,9 @@ PyMethodDef kMethods[] = {
                "disturbance(model, amplitude, omega, phase, step_torque, step_time): ISMC.md's D(t)"),
     HIL_METHOD("aba", py_aba,
                "aba(model, q, v, tau, out): one forward-dynamics call (for tests)"),
-    HIL_METHOD("rk4", py_rk4,
+    HIL_METHOD("rk4", py_hold<&Plant::rk4>,
                "rk4(model, q, v, tau, t0, h, n_sub, out) -> finite: classical RK4 over the sub-steps"),
-    HIL_METHOD("ab4", py_ab4,
+    HIL_METHOD("ab4", py_hold<&Plant::ab4>,
                "ab4(model, q, v, tau, t0, h, n_sub, out) -> finite: RK4 for three sub-steps, then Adams-Bashforth 4"),
     {nullptr, nullptr, 0, nullptr}};
 
