@@ -96,7 +96,8 @@ def bare_aba_us(scenario: Any, calls: int = 20_000) -> float:
 def bare_native_hold_us(scenario: Any, integrator: str, holds: int = 2_000) -> float:
     """µs per compiled 1-tick hold (the module's rk4/ab4 called directly, nothing else in the loop)."""
     plant = build_plant(scenario, native=True)
-    module, handle = arm_native.native_module() or arm_native._native, plant._native_model
+    module = arm_native.select(True, plant.disturbance)
+    handle = arm_native.native_model(plant.model.pinocchio_model, module, plant.disturbance)
     run = module.ab4 if integrator == "ab4" else module.rk4
     n_sub = int(np.ceil(scenario.dt / scenario.plant_substep_s - 1e-9))
     q, dq, tau, out = plant.q, plant.dq, np.zeros(plant.n_joints), np.zeros((2, plant.n_joints))

@@ -84,7 +84,7 @@ class ArmPlant:
 
     ``model`` is the plant's truth (for example arm3dof_load.urdf), not the controller's
     estimate; the plant uses its Pinocchio model and data directly, so give it its own
-    RobotModel instance.
+    RobotModel instance. The compiled loops copy the model when the plant is built.
     """
 
     def __init__(
@@ -138,14 +138,7 @@ class ArmPlant:
         self._input_cache: dict[tuple[float, int], tuple[np.ndarray, np.ndarray, list]] = {}
         self._input_buf = np.empty((0, n))
         self._input_triples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        module = arm_native.native_module() if native is None else (arm_native._native if native else None)
-        if native and module is None:
-            raise PlantError("the compiled plant loops (virtual_bus._arm_native) are not built: "
-                             "install a C++17 compiler and reinstall the package (uv sync --reinstall-package hil)")
-        if disturbance is not None and type(disturbance) is not ScenarioDisturbance:
-            if native:
-                raise PlantError("the compiled plant loops take no disturbance but ScenarioDisturbance")
-            module = None  # any other callable is evaluated by the Python loops
+        module = arm_native.select(native, disturbance)
         self._native = module
         self._native_model = None if module is None else arm_native.native_model(self._pin_model, module, disturbance)
         self._native_out = np.zeros((2, n))

@@ -37,6 +37,25 @@ def native_module() -> ModuleType | None:
     return _native
 
 
+def select(native: bool | None, disturbance: object | None) -> ModuleType | None:
+    """The module a plant asking for ``native`` (None: where built and not switched off, True:
+    required, False: never) with ``disturbance`` runs on; None = its Python loops.
+
+    :raises PlantError: ``native=True`` where the module is not built, or with a disturbance it
+        cannot evaluate (anything but a ScenarioDisturbance).
+    """
+    if native is False:
+        return None
+    if native and _native is None:
+        raise PlantError("the compiled plant loops (virtual_bus._arm_native) are not built: "
+                         "install a C++17 compiler and reinstall the package (uv sync --reinstall-package hil)")
+    if disturbance is not None and type(disturbance) is not ScenarioDisturbance:
+        if native:
+            raise PlantError("the compiled plant loops take no disturbance but ScenarioDisturbance")
+        return None  # any other callable is evaluated by the Python loops
+    return _native if native else native_module()
+
+
 def available() -> bool:
     """True when the compiled loops are built (whatever HIL_PLANT_NATIVE says)."""
     return _native is not None
