@@ -5,9 +5,12 @@ C++17 compiler the build warns, skips it, and the plant runs its Python loops (s
 rounding, ~3x slower; virtual_bus/arm_native.py). It is compiled against Pinocchio's and
 Eigen's headers from the build requirements (pin, cmeel-eigen: cmeel wheels put them under
 site-packages/cmeel.prefix/include) and links against no Pinocchio library.
+``HIL_BUILD_NATIVE=0`` builds without it (a robot's computer runs no emulated plant: it saves
+the compile's minute and ~3 GB of RAM).
 """
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -29,8 +32,9 @@ def header_dirs() -> list[str]:
     return []
 
 
-includes = header_dirs()
-if not includes:
+wanted = os.environ.get("HIL_BUILD_NATIVE", "1").strip() != "0"
+includes = header_dirs() if wanted else []
+if wanted and not includes:
     print("hil: Pinocchio/Eigen headers not found in the build environment: building without the "
           "compiled plant loops", file=sys.stderr)
 extensions = [

@@ -7,6 +7,7 @@ rounding, across the disturbance's step; and the errors a caller can make.
 """
 from __future__ import annotations
 
+import os
 import shutil
 import sysconfig
 from pathlib import Path
@@ -29,6 +30,8 @@ built = pytest.mark.skipif(
 def test_the_compiled_loops_are_built_wherever_a_compiler_is() -> None:
     """The extension is optional (setup.py), so a broken build would otherwise pass unnoticed:
     every other test here would skip and the plant would quietly run its Python loops."""
+    if os.environ.get("HIL_BUILD_NATIVE", "1").strip() == "0":
+        pytest.skip("HIL_BUILD_NATIVE=0: built without the compiled loops on purpose")
     compiler = (sysconfig.get_config_var("CXX") or "c++").split()[0]
     headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
     if shutil.which(compiler) is None or not headers.is_file():
