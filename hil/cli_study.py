@@ -47,7 +47,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         plot_all([result], args.plots)
     m = result.metrics
     fmt = lambda xs: " ".join(f"{x:.4g}" for x in xs) if xs else "-"  # noqa: E731
-    print(f"{result.scenario} · {result.label} · {result.t.size} ticks in {result.wall_s:.2f} s")
+    o = result.options
+    print(f"{result.scenario} · {result.label} · {result.t.size} ticks in {result.wall_s:.2f} s · "
+          f"plant {o['integrator'].upper()} at {1e3 * o['substep_s']:g} ms, {o['plant_backend']} loops")
     if m:
         print(f"  rms_err_ss [rad] {fmt(m['rms_err_ss'])}   settle_time {m['settle_time']:.3g} s")
         print(f"  tv_per_s [N·m/s] {fmt(m['tv_per_s'])}   u_max [N·m] {fmt(m['u_max'])}")

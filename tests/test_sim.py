@@ -116,13 +116,21 @@ def test_parse_set_errors(items, needle):
 # --- command line ----------------------------------------------------------------------------
 
 
-def test_cli_sim_integrator_choice_reaches_the_plant(tmp_path):
+def test_cli_sim_integrator_choice_reaches_the_plant(tmp_path, capsys, monkeypatch):
+    from virtual_bus import arm_native
+
     docs = {}
     for method in ("rk4", "ab4"):
         out = tmp_path / f"{method}.json"
         assert main(["sim", "arm3dof", "--duration", "0.3", "--integrator", method, "--json", str(out)]) == 0
         docs[method] = json.loads(out.read_text())
     assert docs["rk4"]["sim"]["integrator"] == "rk4" and docs["ab4"]["sim"]["integrator"] == "ab4"
+    loops = "native" if arm_native.available() else "python"
+    assert docs["rk4"]["sim"]["plant_backend"] == loops
+    assert f"plant AB4 at 0.1 ms, {loops} loops" in capsys.readouterr().out
+    monkeypatch.setenv("HIL_PLANT_NATIVE", "0")
+    assert main(["sim", "arm3dof", "--duration", "0.05"]) == 0
+    assert "plant RK4 at 0.1 ms, python loops" in capsys.readouterr().out
     rms = [np.array(docs[m]["metrics"]["u_rms"], dtype=float) for m in ("rk4", "ab4")]
     assert np.allclose(rms[0], rms[1], rtol=1e-6) and not np.array_equal(rms[0], rms[1])
 
