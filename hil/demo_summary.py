@@ -116,6 +116,10 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
         if (hint := quota_hint(stalls)) is not None:
             console.print(f"       {hint}")
     console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
+    plant = result.get("plant") or {}
+    if "plant_backend" in plant:  # the emulated arm's integration (absent on real drives)
+        console.print(f"plant  {plant['integrator'].upper()} at {plant['substep_s'] * 1e3:g} ms on its "
+                      f"{plant['plant_backend']} loops · {plant['plant_time_s']:.2f} s of arm time")
     parts = len(result.get("recording_parts") or ())
     more = f" and {parts - 1} more part(s) (hil.recording_parts)" if parts > 1 else ""
     console.print(f"record {result['recording']}{more}")

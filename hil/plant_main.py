@@ -87,6 +87,7 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
         if stats_json:
             Path(stats_json).write_text(json.dumps({
                 "frames": stats.frames, "triggers": stats.triggers, "plant_time_s": stats.plant_time_s,
+                "integrator": plant.method, "substep_s": plant.substep_s, "plant_backend": plant.backend,
                 "faults_fired": [{"at_s": f.at_s, "joint": cfg.joint_names[f.index], "code": f.code}
                                  for f in emulator.fired],
                 "braked": [bool(b) for b in emulator.braked],

@@ -49,6 +49,11 @@ def test_demo_json_has_the_documented_keys(cia402_demo: dict) -> None:
     assert 0.5 < result["bus"]["load"] < 0.8  # SYNC + 3 x (4-byte RPDO + 8-byte TPDO) + TPDO2/10 at 1 Mbit/s
     assert result["telemetry"] == "hil/@v1/arm3dof"
     assert Path(result["recording"]).exists()
+    from virtual_bus import arm_native
+
+    plant = result["plant"]  # the emulated arm says how it was integrated
+    assert (plant["integrator"], plant["substep_s"]) == ("rk4", 1e-4)
+    assert plant["plant_backend"] == ("native" if arm_native.available() else "python")
 
 
 def test_recording_has_every_cycle_and_every_frame(cia402_demo: dict) -> None:
