@@ -91,7 +91,7 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
                 "faults_fired": [{"at_s": f.at_s, "joint": cfg.joint_names[f.index], "code": f.code}
                                  for f in emulator.fired],
                 "braked": [bool(b) for b in emulator.braked],
-                # the first time each brake engaged: how long after the last frame it took
+                # the first time each brake engaged: how long after that drive's last command
                 "brake_latency_s": {cfg.joint_names[i]: lat for i, lat, _ in reversed(emulator.brake_log)},
                 "brake_log": [[cfg.joint_names[i], lat, t] for i, lat, t in emulator.brake_log],
                 "q": plant.q.tolist(), "dq": plant.dq.tolist(),

@@ -64,6 +64,7 @@ def test_emulated_drive_state_machine_over_the_bus(buses) -> None:
 def test_rpdo_watchdog_trips_on_the_callers_clock(buses) -> None:
     host, device = buses
     group = Cia402DeviceGroup(device, make_joints((2,)))
+    assert np.isnan(group.last_commands()).all()  # no RPDO yet
     step = Stepper(host, device, group)
     step.write(2, 0x6060, 0, b"\x0a")
     assert step.write(2, 0x1400, 5, (50).to_bytes(2, "little"))[0] == 0x60  # RPDO1 deadline 50 ms
@@ -74,6 +75,7 @@ def test_rpdo_watchdog_trips_on_the_callers_clock(buses) -> None:
     step.replies()
     step.now = 1.0
     step.command(2, 0x0F, 400)  # last RPDO at t = 1.0
+    assert group.last_commands().tolist() == [1.0]  # what the RPDO deadline counts from
     assert group.poll(1.049) <= 1.05
     assert group.state_of(0) == S.OPERATION_ENABLED
     group.poll(1.05)

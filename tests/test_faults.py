@@ -147,12 +147,9 @@ def test_drive_watchdogs_stop_the_arm_when_the_controller_goes_silent(tmp_path: 
     assert result["plant"]["brake_log"][0][2] >= 0.99, "the brakes engaged before the fault"
     latency = result["plant"]["brake_latency_s"]
     assert set(latency) == {"joint1", "joint2", "joint3"}, result["plant"]
-    # the watchdog's own deadline plus its polling granularity; this is the emulated drive's
-    # safety function, not a performance figure. The latency counts from the last frame the
-    # plant received at all, each drive's deadline from its own last RPDO: joint 1's RPDO goes
-    # out before joint 2's and 3's (and the host's heartbeat may follow), so its brake can
-    # engage up to that much wire earlier than 100 ms after the last frame (measured 99.95 ms).
-    assert all(RPDO_WATCHDOG_S - 1e-3 <= v < RPDO_WATCHDOG_S + 0.15 for v in latency.values()), latency
+    # the watchdog's own deadline plus its polling granularity, each counted from that drive's
+    # own last RPDO; this is the emulated drive's safety function, not a performance figure
+    assert all(RPDO_WATCHDOG_S <= v < RPDO_WATCHDOG_S + 0.15 for v in latency.values()), latency
     assert result["plant"]["braked"] == [True, True, True]
     rec = read_recording(result["recording"])
     if expect == "frozen":

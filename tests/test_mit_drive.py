@@ -329,6 +329,7 @@ def test_watchdog_zeroes_torque_when_commands_stop(device) -> None:
     dev.poll(t0 + 0.030)
     assert dev.torques()[0] == 0.0 and dev.torques()[1] == pytest.approx(-5.0, abs=AK80_9.step("t"))
     assert dev.counters.watchdog_trips == 1 and dev.watchdog_tripped == (True, False)
+    assert dev.last_commands().tolist() == [t0 + 0.001, t0 + 0.020]  # what each watchdog counts from
     assert dev.motor_mode == (True, True)  # Katz: commands zeroed, still in motor mode
     dev.handle(_frame(1, encode_command(0, 0, 0, 0, 3.0, AK80_9)), t0 + 0.040)  # re-armed by a command
     assert dev.torques()[0] == pytest.approx(3.0, abs=AK80_9.step("t"))

@@ -214,6 +214,11 @@ class Cia402DeviceGroup:
         """Per joint: is the drive in OPERATION ENABLED (torque on, holding brake released)?"""
         return np.array([d.state == State402.OPERATION_ENABLED for d in self._drives])
 
+    def last_commands(self) -> np.ndarray:
+        """Per joint: device time of its last RPDO (or of enabling, where its RPDO deadline starts),
+        NaN before either: what its RPDO watchdog counts from."""
+        return np.array([max(d.rpdo_time.values(), default=math.nan) for d in self._drives])
+
     def node_ids(self) -> tuple[int, ...]:
         return tuple(d.joint.node_id for d in self._drives)
 

@@ -17,6 +17,7 @@ what each does to the drives and the arm. The shared types are virtual_bus/emula
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Callable, Sequence
@@ -87,8 +88,9 @@ class Emulator(RunLoop):
         self._brake_q = plant.q
         self._faults = sorted(faults, key=lambda f: f.at_s)
         self.fired: list[DriveFaultEvent] = []
-        #: (joint index, seconds from the last frame received to the brake engaging, plant time): how fast
-        #: the drives' own watchdogs stop the arm when the controller goes silent
+        #: (joint index, seconds from that drive's last command to its brake engaging, plant time):
+        #: how fast the drives' own watchdogs stop the arm when the controller goes silent (from the
+        #: last frame received, for a drive that never had a command)
         self.brake_log: list[tuple[int, float, float]] = []
         self._last_rx = time.monotonic()
         sync_buses = [eb for eb in self.buses if uses_sync(eb)]
@@ -175,9 +177,19 @@ class Emulator(RunLoop):
         engage = ~enabled & ~self._braked
         if engage.any():
             self._brake_q[engage] = self.plant.q[engage]
-            latency = time.monotonic() - self._last_rx
-            self.brake_log.extend((int(i), latency, self.plant.t) for i in np.flatnonzero(engage))
+            now = time.monotonic()
+            since = self.device_time(now) - self._last_commands()  # each drive's own silence
+            for i in np.flatnonzero(engage):
+                latency = float(since[i]) if math.isfinite(since[i]) else now - self._last_rx
+                self.brake_log.append((int(i), latency, self.plant.t))
         self._braked = ~enabled
+
+    def _last_commands(self) -> np.ndarray:
+        """Per joint: device time of its drive's last command (NaN before the first)."""
+        last = np.full(self._braked.size, math.nan)
+        for eb, ix in zip(self.buses, self._ix):
+            last[ix] = eb.group.last_commands()
+        return last
 
     def _apply_brakes(self) -> None:
         if self._braked.any():

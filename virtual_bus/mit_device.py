@@ -239,6 +239,12 @@ class MitDeviceGroup:
         with self._lock:
             return np.array([bool(s.motor_mode and not s.fault) for s in self._state])
 
+    def last_commands(self) -> np.ndarray:
+        """Per joint: device time of its last command or motor-mode entry (NaN before either):
+        what its command watchdog counts from."""
+        with self._lock:
+            return np.array([s.last_cmd or math.nan for s in self._state])
+
     def node_ids(self) -> tuple[int, ...]:
         return tuple(m.motor_id for m in self.motors)
 
