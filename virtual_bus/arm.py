@@ -217,14 +217,15 @@ class ArmPlant:
             raise PlantError(f"method must be one of {', '.join(INTEGRATORS)}, got {method!r}")
         ab4 = (method or self.method) == "ab4" and n_sub > 3
         if self._native is not None:
-            final = self._integrate_native(tau, h, n_sub, ab4)
+            final, finite = self._integrate_native(tau, h, n_sub, ab4)
         else:
             inputs = self._stage_inputs(tau, h, n_sub)
             if ab4:
                 final = self._integrate_ab4(self._q, self._dq, tau, inputs, h, n_sub)
             else:
                 final = self._integrate(self._q, self._dq, tau, inputs, h, n_sub)
-        if not _finite(final):
+            finite = _finite(final)
+        if not finite:
             q, dq = final[0], final[1]
             raise PlantError(
                 f"plant state became non-finite between t={self._t:.6f} s and t={self._t + duration:.6f} s "
@@ -271,15 +272,15 @@ class ArmPlant:
             return self._input_triples
         return [(inputs[2 * k], inputs[2 * k + 1], inputs[2 * k + 2]) for k in range(n_sub)]
 
-    def _integrate_native(self, tau: np.ndarray, h: float, n_sub: int, ab4: bool) -> np.ndarray:
+    def _integrate_native(self, tau: np.ndarray, h: float, n_sub: int, ab4: bool) -> tuple[np.ndarray, bool]:
         """The same sub-steps and stage inputs in the compiled loops; returns the final [q, v]
-        (a reused buffer)."""
+        (a reused buffer) and whether it is finite (checked there)."""
         run = self._native.ab4 if ab4 else self._native.rk4
         try:
-            run(self._native_model, self._q, self._dq, tau, self._t, h, n_sub, self._native_out)
+            finite = run(self._native_model, self._q, self._dq, tau, self._t, h, n_sub, self._native_out)
         except ValueError as err:
             raise PlantError(f"ABA failed at t={self._t:.6f} s: {err}") from err
-        return self._native_out
+        return self._native_out, finite
 
     def _integrate(
         self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, inputs: np.ndarray | None, h: float, n_sub: int

@@ -22,9 +22,9 @@ class EmulatedBus:
     """One bus with the device group on it and which arm joints that group drives."""
 
     bus: can.BusABC
-    # Cia402DeviceGroup | MitDeviceGroup: handle, is_sync, torques, set_state, on_sync, poll, close (a group
-    # whose is_sync is ever true takes on_sync(now, sampled, data): `sampled()` once its TPDOs are out,
-    # data the SYNC's payload)
+    # Cia402DeviceGroup | MitDeviceGroup: handle, is_sync, torques, set_state, enabled, last_commands,
+    # on_sync, poll, close (a group whose is_sync is ever true takes on_sync(now, sampled, data):
+    # `sampled()` once its TPDOs are out, data the SYNC's payload)
     group: Any
     indices: tuple[int, ...]
     silencer: "SilenceableBus | None" = None  # what the group sends through, to make drives go silent
