@@ -287,18 +287,23 @@ class Cia402Bus:
     def begin_cycle(self) -> None:
         """Send SYNC (pipelined: it went out with the last commands); late frames are taken first.
 
-        sync "ahead": the answers to the last SYNC that are in are this cycle's feedback; then SYNC.
+        sync "ahead": SYNC first, then the answers to the last SYNC that are in are this cycle's
+        feedback. SYNC goes out before anything else so that it keeps a fixed offset from the
+        deadline: the drives lock their cycle onto it, and its jitter would be theirs (taking
+        the queued answers first put it 70-160 µs after the deadline, by how many were queued).
+        Its own answers cannot be in before its wire time and the drives' reaction, much longer
+        than taking what is queued; one that is (the host stalled in between) is newer feedback.
         """
         self._heartbeats.cycle()
         if self._pipelined:
             self._maybe_heartbeat()
             return
         if self._sync_ahead:
+            self._send_sync()
             self._reset_fresh()
             while (msg := self._bus.recv(0.0)) is not None:
                 self._on_frame(msg, cyclic=True)
             self._heartbeats.check(self._status)
-            self._send_sync()
             self._maybe_heartbeat()
             return
         self._sync()
