@@ -64,7 +64,7 @@ def _read(path: str) -> str:
 def config_variant(src: str | Path, dest_dir: str | Path, *, name: str, rate_hz: float | None = None,
                    telemetry: bool | None = None, recording: bool | None = None,
                    bus: Mapping[str, Any] | None = None, controller: str | None = None,
-                   io_schedule: str | None = None) -> str:
+                   io_schedule: str | None = None, compute_lead: float | None = None) -> str:
     """A copy of a service config with a few fields changed, written under dest_dir.
 
     Paths in the original are relative to its directory, so they are made absolute first; the
@@ -88,6 +88,8 @@ def config_variant(src: str | Path, dest_dir: str | Path, *, name: str, rate_hz:
         section.pop("params", None)
     if io_schedule is not None:
         data.setdefault("controller", {})["io_schedule"] = io_schedule
+    if compute_lead is not None:
+        data.setdefault("controller", {})["compute_lead"] = float(compute_lead)
     if telemetry is not None:
         tel["enabled"] = telemetry
     if recording is not None:

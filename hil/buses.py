@@ -97,7 +97,7 @@ def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any, *, io_sch
 
     CiA 402 under the sequential schedule runs pipelined (SYNC right after the commands, its
     TPDOs read at the next cycle's start); under the overlapped one the SYNC opens the cycle
-    and the TPDOs read are the previous SYNC's (drivers.cia402.drive.SYNC_MODES). Its heartbeats
+    and the TPDOs read are the previous SYNC's (drivers.cia402.sync.SYNC_MODES). Its heartbeats
     count lockstep_period_s per cycle when the plant runs in lockstep (drivers/cia402/heartbeat.py).
     """
     if group.protocol == "cia402":

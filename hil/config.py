@@ -77,6 +77,7 @@ IO_SCHEDULES = ("sequential", "overlapped")
 LOOP_DELAY_PERIODS = {"sequential": 1, "overlapped": 2}
 #: overlapped leaves the rest of the period to the compute that follows the collect
 DEFAULT_COLLECT_WINDOW = {"sequential": 0.9, "overlapped": 0.8}
+DEFAULT_COMPUTE_LEAD = 0.4
 #: [[bus]] keys that only CiA 402 drives use: their value when unset, and what MIT motors lack
 _CIA402_BUS_KEYS = {"heartbeat_timeout_ms": (None, "heartbeat"), "heartbeat_ms": (None, "heartbeat"),
                     "sync_counter": (0, "SYNC")}
@@ -95,6 +96,10 @@ class ControllerConfig:
     io_schedule: str = "sequential"
     #: share of the period the loop waits for feedback, from the cycle's start (realtime)
     collect_window: float = 0.9
+    #: CiA 402, overlapped: the loop wakes this share of the period before each deadline, takes
+    #: the feedback (the previous SYNC's answers) and computes, so that SYNC and the RPDOs go
+    #: out back to back on the deadline (0: SYNC on waking, the compute after it)
+    compute_lead: float = 0.25
     #: realtime: how long before each deadline the loop stops sleeping and spins [µs]
     #: (hil.pacing.DEFAULT_SPIN_NS: the CPU it burns is this times the rate)
     wake_spin_us: float = 60.0
@@ -231,6 +236,7 @@ def parse_config(data: dict[str, Any], path: str) -> HilConfig:
         params=params,
         io_schedule=schedule,
         collect_window=ctrl_t.number("collect_window", DEFAULT_COLLECT_WINDOW[schedule], lo=0.05, hi=1.0),
+        compute_lead=ctrl_t.number("compute_lead", DEFAULT_COMPUTE_LEAD, lo=0.0, hi=0.8),
         wake_spin_us=ctrl_t.number("wake_spin_us", DEFAULT_SPIN_NS / 1000.0, lo=0.0, hi=10000.0),
     )
     ctrl_t.finish()

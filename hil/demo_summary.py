@@ -79,7 +79,8 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
         "steady_after_s": steady_after,
         "metrics": metrics,
         "loop": {k: loop[k] for k in ("rate_hz", "cycles", "late_us_p50", "late_us_p99", "late_us_max", "missed")}
-        | {"compute_us_p50": loop["compute_us_p50"], "missing_frames": loop["missing_frames"]},
+        | {"compute_us_p50": loop["compute_us_p50"], "missing_frames": loop["missing_frames"],
+           "computed_before_sync": loop.get("computed_before_sync", 0)},
         "bus": {"load": bus["load"], "loads": bus.get("loads"), "frames_tx": bus["frames_tx"], "frames_rx": bus["frames_rx"],
                 "hub_load": hub_loads or None, "counters": bus.get("counters"),
                 "injected": hub_faults or None},
@@ -107,7 +108,9 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
     lp, bus = result["loop"], result["bus"]
     console.print(f"loop   {lp['cycles']} cycles at {lp['rate_hz']:g} Hz · wake late p50 {lp['late_us_p50']:.0f} µs, "
                   f"p99 {lp['late_us_p99']:.0f} µs, max {lp['late_us_max']:.0f} µs · missed {lp['missed']} · "
-                  f"missing frames {lp['missing_frames']} · compute p50 {lp['compute_us_p50']:.0f} µs")
+                  f"missing frames {lp['missing_frames']} · compute p50 {lp['compute_us_p50']:.0f} µs"
+                  + (f", {lp['computed_before_sync'] / lp['cycles']:.1%} before the SYNC"
+                     if lp.get("computed_before_sync") and lp["cycles"] else ""))
     stalls = result.get("stalls")
     if stalls and stalls["skipped"]:
         console.print(f"gaps   {stalls['skipped']} deadline(s) skipped in {stalls['stalls']} stall(s) of the loop, the "

@@ -24,8 +24,9 @@ class Pacer(Protocol):
 
     def start(self) -> None: ...
 
-    def wait(self, cycle: int) -> int:
-        """Block until cycle's deadline; return the wake lateness in ns (0 in lockstep)."""
+    def wait(self, cycle: int, lead_ns: int = 0) -> int:
+        """Block until ``lead_ns`` before cycle's deadline; return the wake lateness in ns
+        (0 in lockstep)."""
 
     def loop_time(self, cycle: int) -> float:
         """The loop's time of cycle (s since start): what the controller and trajectory see."""
@@ -57,8 +58,8 @@ class RealtimePacer:
     def deadline_ns(self, cycle: int) -> int:
         return self._base_mono + cycle * self.period_ns
 
-    def wait(self, cycle: int) -> int:
-        deadline = self.deadline_ns(cycle)
+    def wait(self, cycle: int, lead_ns: int = 0) -> int:
+        deadline = self.deadline_ns(cycle) - lead_ns
         now = time.monotonic_ns()
         remaining = deadline - now - self.spin_ns
         if remaining > 0:
@@ -84,7 +85,7 @@ class LockstepPacer:
     def start(self) -> None:
         self._base_unix = time.time_ns()
 
-    def wait(self, cycle: int) -> int:
+    def wait(self, cycle: int, lead_ns: int = 0) -> int:
         return 0
 
     def deadline_ns(self, cycle: int) -> int:

@@ -35,6 +35,9 @@ LOCKSTEP_LOSSY_WAIT_S = 0.1
 #: longer than a period, waiting (the cycle overruns, is counted, and the schedule skips a slot)
 #: beats declaring the feedback lost.
 COLLECT_WINDOW = 0.9
+#: computing before the SYNC: added to the compute's recent high when deciding whether the
+#: feedback came in time for it (the gather and the first frames' encoding)
+COMPUTE_MARGIN_NS = 20_000
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,8 @@ class LoopResult:
     torque_limited_cycles: int = 0
     skipped_cycles: int = 0  # deadlines skipped after a stall (counted in missed_deadlines too)
     slots: int = 0  # schedule slots covered (cycles + skipped)
+    #: cycles whose command was computed before their SYNC (compute_lead; the rest after it)
+    computed_before_sync: int = 0
     elapsed_s: float = 0.0
 
 
@@ -71,7 +76,7 @@ class ControlLoop:
                  collect_timeout_s: float, lockstep: bool,
                  progress: Callable[[int, int], None] | None = None, soft_start_s: float = 0.0,
                  remote: Any = None, command_lag: Sequence[int] = (), collect_window: float = COLLECT_WINDOW,
-                 stale_hold: StaleHold | None = None) -> None:
+                 stale_hold: StaleHold | None = None, compute_lead: float = 0.0) -> None:
         self.buses = list(buses)
         self.map = joint_map
         self.controller = controller
@@ -96,6 +101,13 @@ class ControlLoop:
         self._ahead = tuple(i for i, lag in enumerate(lags) if lag)  # sent before the compute
         self._after = tuple(i for i, lag in enumerate(lags) if not lag)  # sent after it
         self.collect_window = collect_window
+        # every bus can take its feedback before its SYNC (CiA 402, overlapped): compute first
+        self._sync_last = bool(self.buses) and compute_lead > 0 and all(
+            getattr(b, "feedback_before_sync", False) for b in self.buses)
+        self.compute_lead = compute_lead
+        # starts at the whole lead (the first cycles compute after the SYNC) and comes down to
+        # what the compute takes within a few hundred cycles
+        self._compute_budget_ns = int(compute_lead * self.pacer.period_ns)
         # the command on stale feedback (default: the last one held, no decay)
         self.stale_hold = stale_hold or StaleHold(n_joints, None, hold_cycles=0, decay_cycles=1.0)
         self.q_start: np.ndarray | None = None
@@ -164,6 +176,24 @@ class ControlLoop:
                     "node_id": st.node_id, "lifecycle": st.lifecycle.name, "state": st.state,
                     "fault": st.fault, "fault_text": st.fault_text, "error_code": st.last_error_code}, stamp)
 
+    def _collect(self, deadline: float) -> int:
+        missing = 0
+        for bus in self.buses:
+            missing += bus.collect(deadline)
+        return missing
+
+    def _io_deadline(self, lockstep_wait: float, missing_before: int, t_sync: float | None) -> float:
+        """Until when collect waits for feedback (time.monotonic() seconds).
+
+        lockstep: for the plant, but not again and again for a frame that did not come last
+        cycle. realtime: the replies need their wire time after the SYNC (or the cycle's
+        start) at ``t_sync``, wherever in the period that was: a late cycle overruns (counted;
+        the next deadline is then skipped) rather than run on feedback it did not wait for.
+        """
+        if self.lockstep:
+            return time.monotonic() + (lockstep_wait if not missing_before else LOCKSTEP_RETRY_WAIT_S)
+        return (t_sync if t_sync is not None else time.monotonic()) + self.collect_window * self.pacer.period_ns / 1e9
+
     def _send(self, tau: np.ndarray, which: tuple[int, ...]) -> None:
         buses, parts = self.buses, self._parts
         for i in which:
@@ -190,8 +220,11 @@ class ControlLoop:
         next_progress = progress_every
         status_every = max(1, int(STATUS_PERIOD_S / dt))
         next_status = 0
+        # CiA 402, overlapped: wake `lead` before the deadline, take the feedback (the previous
+        # SYNC's answers) and compute; SYNC and the commands then go out back to back on it
+        lead_ns = int(self.compute_lead * period_ns) if self._sync_last else 0
         while not self.stop_requested and (n_cycles is None or k < n_cycles):
-            late = self.pacer.wait(k)
+            late = self.pacer.wait(k, lead_ns)
             if not self.lockstep and late >= period_ns:
                 # woke a whole period (or more) late: those deadlines are gone. Running them
                 # back to back would leave no time for the drives to answer; skip to the current
@@ -205,22 +238,34 @@ class ControlLoop:
                     break
             t_io0 = time.monotonic_ns()
             self.frames.reset(seq)  # frames carry the record's seq, like everything recorded
-            for bus in self.buses:
-                bus.begin_cycle()
             # lockstep waits for the plant (determinism), but not again and again for a frame
             # that did not come last cycle: a dead drive must not stall the loop
-            if self.lockstep:
-                if missing_before:  # frames do get lost on this bus: stop waiting long for them
-                    lockstep_wait = min(lockstep_wait, LOCKSTEP_LOSSY_WAIT_S)
-                io_deadline = time.monotonic() + (lockstep_wait if not missing_before else LOCKSTEP_RETRY_WAIT_S)
+            if self.lockstep and missing_before:  # frames do get lost on this bus: stop waiting long
+                lockstep_wait = min(lockstep_wait, LOCKSTEP_LOSSY_WAIT_S)
+            sync_pending = self._sync_last
+            waited_ns = 0  # time spent waiting for the SYNC's deadline: neither I/O nor work
+            if sync_pending:
+                for bus in self.buses:
+                    bus.take_feedback()
+                # realtime: the answers have until the compute must start to end by the deadline
+                compute_by = self.pacer.deadline_ns(k) - self._compute_budget_ns
+                missing = self._collect(self._io_deadline(lockstep_wait, missing_before, None)
+                                        if self.lockstep else compute_by / 1e9)
+                if missing or (not self.lockstep and time.monotonic_ns() > compute_by):
+                    # not in time: SYNC on its deadline, then wait on and compute as without the lead
+                    t_w0 = time.monotonic_ns()
+                    self.pacer.wait(k)
+                    t_sync = time.monotonic_ns()
+                    waited_ns = t_sync - t_w0
+                    for bus in self.buses:
+                        bus.begin_cycle()
+                    sync_pending = False
+                    missing = self._collect(self._io_deadline(0.0, 1, t_sync / 1e9))
             else:
-                # the replies need their wire time after the SYNC went out, wherever in the period
-                # that was: a late cycle overruns (counted; the next deadline is then skipped)
-                # rather than running on feedback it did not wait for
-                io_deadline = t_io0 / 1e9 + self.collect_window * dt
-            missing = 0
-            for bus in self.buses:
-                missing += bus.collect(io_deadline)
+                t_sync = time.monotonic_ns() / 1e9
+                for bus in self.buses:
+                    bus.begin_cycle()
+                missing = self._collect(self._io_deadline(lockstep_wait, missing_before, t_sync))
             missing_before = missing
             if self._ahead:  # the previous cycle's command, as soon as this cycle's feedback is in
                 self._send(self.tau_cmd, self._ahead)
@@ -258,11 +303,20 @@ class ControlLoop:
                 if self._ahead:  # the zero command goes out now, not at the next cycle's start
                     self._send(self.tau_cmd, self._ahead)
             t_c1 = time.monotonic_ns()
+            if self._sync_last:  # what the compute took, held at its recent high: when it must start
+                self._compute_budget_ns = max(t_c1 - t_c0 + COMPUTE_MARGIN_NS,
+                                              self._compute_budget_ns - self._compute_budget_ns // 32)
+            if sync_pending:  # SYNC on its deadline, the commands right behind it
+                self.pacer.wait(k)
+                waited_ns = time.monotonic_ns() - t_c1
+                for bus in self.buses:
+                    bus.begin_cycle()
+                res.computed_before_sync += 1
             if self._after:
                 self._send(self.tau_cmd, self._after)
             t_end = time.monotonic_ns()
             compute_ns = t_c1 - t_c0
-            io_ns = (t_c0 - t_io0) + (t_end - t_c1)
+            io_ns = (t_c0 - t_io0) + (t_end - t_c1) - waited_ns
             overrun = (not self.lockstep) and (t_end > self.pacer.deadline_ns(k) + period_ns)
             rec["seq"] = seq
             rec["stamp_ns"] = self.pacer.stamp_ns(k)
@@ -289,7 +343,7 @@ class ControlLoop:
             self.frames.flush()
             if self.remote is not None:
                 self.remote.apply_pending(self, rec["stamp_ns"])
-            res.busy.add(time.monotonic_ns() - t_io0)
+            res.busy.add(time.monotonic_ns() - t_io0 - waited_ns)
             res.late.add(late)
             res.compute.add(compute_ns)
             res.io.add(io_ns)

@@ -199,7 +199,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
                            progress=opts.progress, soft_start_s=cfg.safety.soft_start_s, remote=remote,
                            command_lag=tuple(command_lag(g.protocol, cfg.controller.io_schedule) for g in groups),
                            stale_hold=make_stale_hold(cfg, controller),
-                           collect_window=cfg.controller.collect_window)
+                           collect_window=cfg.controller.collect_window, compute_lead=cfg.controller.compute_lead)
         try:
             # every bus configured before any drive is enabled: an enabled joint at zero torque
             # sags while it waits, and configuring a bus (SDO) takes far longer than enabling it
@@ -289,6 +289,7 @@ def loop_summary(cfg: HilConfig, opts: RunOptions, res: LoopResult, frames: Fram
             "busy_us_p999": res.busy.percentile_us(99.9),
             "missed": res.missed_deadlines,
             "skipped": res.skipped_cycles,
+            "computed_before_sync": res.computed_before_sync,
             "missing_frames": res.missing_frames,
         },
         "bus": {

@@ -31,11 +31,14 @@ DURATION_S = 1.0
 RPDO1_IDS = (0x201, 0x202, 0x203)
 
 
-def run_demo(tmp_path: Path, config: Path, schedule: str) -> tuple[dict, object]:
-    variant = config_variant(config, tmp_path, name=f"{config.stem}_{schedule}", io_schedule=schedule)
-    summary = tmp_path / f"{schedule}.json"
+def run_demo(tmp_path: Path, config: Path, schedule: str, *, compute_lead: float | None = None,
+             clock: str = "lockstep") -> tuple[dict, object]:
+    tag = schedule if compute_lead is None else f"{schedule}_lead{compute_lead:g}"
+    variant = config_variant(config, tmp_path, name=f"{config.stem}_{tag}", io_schedule=schedule,
+                             compute_lead=compute_lead)
+    summary = tmp_path / f"{tag}.json"
     proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--config", variant, "--duration", str(DURATION_S),
-                           "--clock", "lockstep", "--out", str(tmp_path / schedule), "--json", str(summary),
+                           "--clock", clock, "--out", str(tmp_path / tag), "--json", str(summary),
                            "--zenoh-listen", "tcp/127.0.0.1:0"], cwd=REPO, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(summary.read_text())
@@ -87,6 +90,38 @@ def test_cia402_commands_go_out_in_the_cycle_the_schedule_says(tmp_path: Path, s
         assert order.count(0x80) == 1 and order.count("rx") == 3 and order[-3:] == list(RPDO1_IDS), order
     else:  # pipelined: last cycle's TPDOs are read first, the RPDOs and SYNC close the cycle
         assert order[-4:] == [*RPDO1_IDS, 0x80], order
+
+
+def test_cia402_computing_before_the_sync_changes_when_not_what(tmp_path: Path) -> None:
+    """compute_lead (overlapped CiA 402): the loop takes the previous SYNC's answers and computes
+    before the deadline, then sends SYNC and the RPDOs back to back. The same feedback, the same
+    commands latched at the same SYNC: in lockstep the run equals the one computing after the
+    SYNC bit for bit, and only the order of the host's frames in a cycle differs."""
+    early, rec_early = run_demo(tmp_path, CONFIGS / "arm3dof.toml", "overlapped")  # the default lead
+    after, rec_after = run_demo(tmp_path, CONFIGS / "arm3dof.toml", "overlapped", compute_lead=0.0)
+    cycles = early["loop"]["cycles"]
+    assert cycles == after["loop"]["cycles"] > 500
+    assert (early["loop"]["computed_before_sync"], after["loop"]["computed_before_sync"]) == (cycles, 0)
+    for key in ("q", "dq", "tau_ctrl", "tau_cmd"):
+        assert np.array_equal(rec_early.cycles[key], rec_after.cycles[key]), key
+    assert replay(early["recording"]).identical
+    # computed first: the answers, then SYNC with the RPDOs right behind it; after: the same here
+    # (SYNC after the queued answers, the compute, the RPDOs), the difference is in wall time
+    assert tx_order(rec_early, 500) == tx_order(rec_after, 500) == ["rx"] * 3 + [0x80, *RPDO1_IDS]
+
+
+def test_cia402_compute_lead_in_realtime_falls_back_when_there_is_no_time(tmp_path: Path) -> None:
+    """Realtime: with the default lead at 1 kHz the feedback is in long before the compute must
+    start, so cycles are computed before their SYNC; with a lead shorter than the compute every
+    cycle falls back to SYNC on the deadline and the compute after it. Either way no feedback is
+    lost and the replay is exact."""
+    early, _ = run_demo(tmp_path, CONFIGS / "arm3dof.toml", "overlapped", clock="realtime")
+    short, _ = run_demo(tmp_path, CONFIGS / "arm3dof.toml", "overlapped", compute_lead=0.01, clock="realtime")
+    assert early["loop"]["computed_before_sync"] > 0
+    assert short["loop"]["computed_before_sync"] == 0  # 10 µs of lead: less than any compute
+    for result in (early, short):
+        assert result["exit_code"] == 0 and result["loop"]["missing_frames"] <= 3, result["loop"]
+        assert replay(result["recording"]).identical
 
 
 @pytest.mark.parametrize("schedule,shift", [("sequential", 0), ("overlapped", 1)])

@@ -32,24 +32,13 @@ from drivers.cia402.objects import DEFAULT_EDS_PATH, Cia402Joint
 from drivers.cia402.startup import PDO_NOT_VALID, check_bus_options, configure_drive, enable_all
 from drivers.cia402.statemachine import Controlword, State402, decode_state
 from drivers.cia402.status import on_emcy, on_heartbeat, on_state_change
-from drivers.cia402.sync import SyncProducer, tpdo2_start_values
+from drivers.cia402.sync import SYNC_MODES, SyncProducer, tpdo2_start_values
 from drivers.errors import ConfigurationError, DriveError, ProtocolDecodeError
 
 __all__ = ["PDO_NOT_VALID", "SDO_ATTEMPTS", "SYNC_MODES", "Cia402Bus", "Cia402Joint"]
 
 _KIND_TPDO1, _KIND_TPDO2, _KIND_EMCY, _KIND_HEARTBEAT, _KIND_SDO = range(5)
 
-
-#: When the host sends SYNC (Cia402Bus ``sync``). "in_cycle": begin_cycle sends it and collect
-#: waits for its TPDOs. "after_commands" (pipelined, the sequential I/O schedule): SYNC goes out
-#: right after the commands, so the drives' answers travel while the host sleeps and are read at
-#: the next cycle's start (the state is one period old, the torque is applied one period sooner:
-#: the same sample-to-actuation delay, without waiting ≥ 400 µs of wire time inside every
-#: cycle). "ahead" (the overlapped schedule): SYNC opens every cycle, and the feedback read is
-#: the answer to the previous cycle's SYNC, which travelled during the last period; the commands
-#: go out after the compute and are latched until the next SYNC, so the wire carries SYNC, TPDOs
-#: and RPDOs back to back while the host computes, at one period more from sample to actuation.
-SYNC_MODES = ("in_cycle", "after_commands", "ahead")
 
 
 class Cia402Bus:
@@ -125,6 +114,7 @@ class Cia402Bus:
             n, bus=name, producer_ms=heartbeat_ms, timeout_ms=heartbeat_timeout_ms, master_id=master_node_id,
             produce=any(j.heartbeat_consumer_ms for j in self._joints), lockstep_period_s=lockstep_period_s,
         )
+        self._feedback_taken = False  # take_feedback() ran, begin_cycle() has not yet
         self._active = False
         self._started = False
         self._configured = False
@@ -287,27 +277,38 @@ class Cia402Bus:
     def begin_cycle(self) -> None:
         """Send SYNC (pipelined: it went out with the last commands); late frames are taken first.
 
-        sync "ahead": SYNC first, then the answers to the last SYNC that are in are this cycle's
-        feedback. SYNC goes out before anything else so that it keeps a fixed offset from the
-        deadline: the drives lock their cycle onto it, and its jitter would be theirs (taking
-        the queued answers first put it 70-160 µs after the deadline, by how many were queued).
-        Its own answers cannot be in before its wire time and the drives' reaction, much longer
-        than taking what is queued; one that is (the host stalled in between) is newer feedback.
+        sync "ahead": take_feedback() (unless the host called it already), then SYNC: taken first,
+        none of this SYNC's own answers can be among the feedback (a virtual-timed bus sends them
+        back at once, and lockstep runs would not repeat).
         """
-        self._heartbeats.cycle()
-        if self._pipelined:
-            self._maybe_heartbeat()
-            return
         if self._sync_ahead:
+            if not self._feedback_taken:
+                self.take_feedback()
+            self._feedback_taken = False
             self._send_sync()
-            self._reset_fresh()
-            while (msg := self._bus.recv(0.0)) is not None:
-                self._on_frame(msg, cyclic=True)
             self._heartbeats.check(self._status)
-            self._maybe_heartbeat()
-            return
-        self._sync()
+        else:
+            self._heartbeats.cycle()
+            if not self._pipelined:
+                self._sync()
         self._maybe_heartbeat()
+
+    @property
+    def feedback_before_sync(self) -> bool:
+        """sync "ahead": the feedback answers the previous SYNC, so it can be taken (take_feedback,
+        collect) and the command computed before this cycle's SYNC (SYNC_MODES)."""
+        return self._sync_ahead
+
+    def take_feedback(self) -> None:
+        """sync "ahead": open the cycle without its SYNC: the answers to the last SYNC that are in
+        are taken, collect() waits for the rest, begin_cycle() then only sends the SYNC."""
+        if not self._sync_ahead:
+            raise DriveError(f"bus {self.name}: take_feedback() needs sync 'ahead' (the overlapped schedule)")
+        self._heartbeats.cycle()
+        self._reset_fresh()
+        while (msg := self._bus.recv(0.0)) is not None:
+            self._on_frame(msg, cyclic=True)
+        self._feedback_taken = True
 
     def _reset_fresh(self) -> None:
         fresh = self._fresh

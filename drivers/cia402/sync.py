@@ -12,6 +12,19 @@ from __future__ import annotations
 from drivers.cia402 import codec
 from drivers.errors import ConfigurationError
 
+#: When the host sends SYNC (Cia402Bus ``sync``). "in_cycle": begin_cycle sends it and collect
+#: waits for its TPDOs. "after_commands" (pipelined, the sequential I/O schedule): SYNC goes out
+#: right after the commands, so the drives' answers travel while the host sleeps and are read at
+#: the next cycle's start (the state is one period old, the torque is applied one period sooner:
+#: the same sample-to-actuation delay, without waiting ≥ 400 µs of wire time inside every
+#: cycle). "ahead" (the overlapped schedule): SYNC opens every cycle, and the feedback read is
+#: the answer to the previous cycle's SYNC, which travelled during the last period; the commands
+#: are latched until the next SYNC, at one period more from sample to actuation. The host either
+#: computes after the SYNC, while the wire carries the TPDOs, or takes the feedback and computes
+#: before it (Cia402Bus.take_feedback): then SYNC and RPDOs go out back to back, and the RPDOs
+#: fill the drives' reaction time after SYNC, which would otherwise leave the wire idle.
+SYNC_MODES = ("in_cycle", "after_commands", "ahead")
+
 #: CiA 301: 0 = SYNC without counter, else the counter runs 1..overflow (2..240)
 MAX_SYNC_COUNTER = 240
 
