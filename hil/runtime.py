@@ -223,6 +223,7 @@ class ControlLoop:
         # CiA 402, overlapped: wake `lead` before the deadline, take the feedback (the previous
         # SYNC's answers) and compute; SYNC and the commands then go out back to back on it
         lead_ns = int(self.compute_lead * period_ns) if self._sync_last else 0
+        lossy_lockstep = False
         while not self.stop_requested and (n_cycles is None or k < n_cycles):
             late = self.pacer.wait(k, lead_ns)
             if not self.lockstep and late >= period_ns:
@@ -242,7 +243,7 @@ class ControlLoop:
             # that did not come last cycle: a dead drive must not stall the loop
             if self.lockstep and missing_before:  # frames do get lost on this bus: stop waiting long
                 lockstep_wait = min(lockstep_wait, LOCKSTEP_LOSSY_WAIT_S)
-            sync_pending = self._sync_last
+            sync_pending = self._sync_last and not lossy_lockstep
             waited_ns = 0  # time spent waiting for the SYNC's deadline: neither I/O nor work
             if sync_pending:
                 for bus in self.buses:
@@ -251,6 +252,9 @@ class ControlLoop:
                 compute_by = self.pacer.deadline_ns(k) - self._compute_budget_ns
                 missing = self._collect(self._io_deadline(lockstep_wait, missing_before, None)
                                         if self.lockstep else compute_by / 1e9)
+                # lockstep, once a frame is lost: a lost answer is only replaced by the answer to
+                # this cycle's own SYNC, after it; waiting for it before the SYNC costs a timeout
+                lossy_lockstep = self.lockstep and missing > 0
                 if missing or (not self.lockstep and time.monotonic_ns() > compute_by):
                     # not in time: SYNC on its deadline, then wait on and compute as without the lead
                     t_w0 = time.monotonic_ns()

@@ -105,9 +105,9 @@ def test_cia402_computing_before_the_sync_changes_when_not_what(tmp_path: Path) 
     for key in ("q", "dq", "tau_ctrl", "tau_cmd"):
         assert np.array_equal(rec_early.cycles[key], rec_after.cycles[key]), key
     assert replay(early["recording"]).identical
-    # computed first: the answers, then SYNC with the RPDOs right behind it; after: the same here
-    # (SYNC after the queued answers, the compute, the RPDOs), the difference is in wall time
-    assert tx_order(rec_early, 500) == tx_order(rec_after, 500) == ["rx"] * 3 + [0x80, *RPDO1_IDS]
+    # computed first: all the answers, then SYNC with the RPDOs right behind it (computed after,
+    # the answers still on their way when SYNC goes out are read after it)
+    assert tx_order(rec_early, 500) == ["rx"] * 3 + [0x80, *RPDO1_IDS]
 
 
 def test_cia402_compute_lead_in_realtime_falls_back_when_there_is_no_time(tmp_path: Path) -> None:
