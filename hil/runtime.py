@@ -56,7 +56,8 @@ class LoopResult:
     compute: LatencyHistogram = field(default_factory=LatencyHistogram)
     io: LatencyHistogram = field(default_factory=LatencyHistogram)
     #: wake-up to the end of the cycle's hand-off (record + frames to the sink, remote
-    #: commands): the loop's whole work per cycle, what telemetry and recording can add to
+    #: commands): the loop's whole work per cycle, what telemetry and recording can add to;
+    #: computing before the SYNC, less the waits for the feedback and for the SYNC's deadline
     busy: LatencyHistogram = field(default_factory=LatencyHistogram)
     stop_reason: StopReason = StopReason.NONE
     stop_detail: str = ""
@@ -245,13 +246,16 @@ class ControlLoop:
                 lockstep_wait = min(lockstep_wait, LOCKSTEP_LOSSY_WAIT_S)
             sync_pending = self._sync_last and not lossy_lockstep
             waited_ns = 0  # time spent waiting for the SYNC's deadline: neither I/O nor work
+            idle_ns = 0  # and, computing before the SYNC, for the feedback: I/O, not work
             if sync_pending:
                 for bus in self.buses:
                     bus.take_feedback()
                 # realtime: the answers have until the compute must start to end by the deadline
                 compute_by = self.pacer.deadline_ns(k) - self._compute_budget_ns
+                t_f0 = time.monotonic_ns()
                 missing = self._collect(self._io_deadline(lockstep_wait, missing_before, None)
                                         if self.lockstep else compute_by / 1e9)
+                idle_ns = time.monotonic_ns() - t_f0  # woken early: mostly waiting for the answers
                 # lockstep, once a frame is lost: a lost answer is only replaced by the answer to
                 # this cycle's own SYNC, after it; waiting for it before the SYNC costs a timeout
                 lossy_lockstep = self.lockstep and missing > 0
@@ -347,7 +351,7 @@ class ControlLoop:
             self.frames.flush()
             if self.remote is not None:
                 self.remote.apply_pending(self, rec["stamp_ns"])
-            res.busy.add(time.monotonic_ns() - t_io0 - waited_ns)
+            res.busy.add(time.monotonic_ns() - t_io0 - waited_ns - idle_ns)
             res.late.add(late)
             res.compute.add(compute_ns)
             res.io.add(io_ns)
