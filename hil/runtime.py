@@ -109,6 +109,7 @@ class ControlLoop:
         # starts at the whole lead (the first cycles compute after the SYNC) and comes down to
         # what the compute takes within a few hundred cycles
         self._compute_budget_ns = int(compute_lead * self.pacer.period_ns)
+        self._lossy_lockstep = False  # lockstep, a frame was lost: compute after the SYNC from now on
         # the command on stale feedback (default: the last one held, no decay)
         self.stale_hold = stale_hold or StaleHold(n_joints, None, hold_cycles=0, decay_cycles=1.0)
         self.q_start: np.ndarray | None = None
@@ -195,6 +196,36 @@ class ControlLoop:
             return time.monotonic() + (lockstep_wait if not missing_before else LOCKSTEP_RETRY_WAIT_S)
         return (t_sync if t_sync is not None else time.monotonic()) + self.collect_window * self.pacer.period_ns / 1e9
 
+    def _feedback_before_sync(self, k: int, lockstep_wait: float, missing_before: int) -> tuple[int, bool, int, int]:
+        """compute_lead: open cycle k without its SYNC and wait for the previous SYNC's answers
+        until the compute must start to end by the deadline (lockstep: until the plant answered).
+
+        Returns (missing, whether the SYNC is still to go, ns waited for the SYNC's deadline, ns
+        spent waiting for the answers). Not in time: SYNC on its deadline, then wait on and
+        compute as without the lead. In lockstep, once a frame is lost, the cycles that follow
+        compute after their SYNC: a lost answer is only replaced by the answer to the cycle's own
+        SYNC, and waiting for it before the SYNC cost a timeout per loss.
+        """
+        for bus in self.buses:
+            bus.take_feedback()
+        compute_by = self.pacer.deadline_ns(k) - self._compute_budget_ns
+        t_f0 = time.monotonic_ns()
+        missing = self._collect(self._io_deadline(lockstep_wait, missing_before, None)
+                                if self.lockstep else compute_by / 1e9)
+        t_f1 = time.monotonic_ns()
+        self._lossy_lockstep = self.lockstep and missing > 0
+        if not missing and (self.lockstep or t_f1 <= compute_by):
+            return 0, True, 0, t_f1 - t_f0
+        self.pacer.wait(k)
+        t_sync = time.monotonic_ns()
+        for bus in self.buses:
+            bus.begin_cycle()
+        if self.lockstep:
+            deadline = time.monotonic() + LOCKSTEP_RETRY_WAIT_S
+        else:
+            deadline = t_sync / 1e9 + self.collect_window * self.pacer.period_ns / 1e9
+        return self._collect(deadline), False, t_sync - t_f1, t_f1 - t_f0
+
     def _send(self, tau: np.ndarray, which: tuple[int, ...]) -> None:
         buses, parts = self.buses, self._parts
         for i in which:
@@ -224,7 +255,6 @@ class ControlLoop:
         # CiA 402, overlapped: wake `lead` before the deadline, take the feedback (the previous
         # SYNC's answers) and compute; SYNC and the commands then go out back to back on it
         lead_ns = int(self.compute_lead * period_ns) if self._sync_last else 0
-        lossy_lockstep = False
         while not self.stop_requested and (n_cycles is None or k < n_cycles):
             late = self.pacer.wait(k, lead_ns)
             if not self.lockstep and late >= period_ns:
@@ -244,33 +274,12 @@ class ControlLoop:
             # that did not come last cycle: a dead drive must not stall the loop
             if self.lockstep and missing_before:  # frames do get lost on this bus: stop waiting long
                 lockstep_wait = min(lockstep_wait, LOCKSTEP_LOSSY_WAIT_S)
-            sync_pending = self._sync_last and not lossy_lockstep
-            waited_ns = 0  # time spent waiting for the SYNC's deadline: neither I/O nor work
-            idle_ns = 0  # and, computing before the SYNC, for the feedback: I/O, not work
+            waited_ns = idle_ns = 0
+            sync_pending = self._sync_last and not self._lossy_lockstep
             if sync_pending:
-                for bus in self.buses:
-                    bus.take_feedback()
-                # realtime: the answers have until the compute must start to end by the deadline
-                compute_by = self.pacer.deadline_ns(k) - self._compute_budget_ns
-                t_f0 = time.monotonic_ns()
-                missing = self._collect(self._io_deadline(lockstep_wait, missing_before, None)
-                                        if self.lockstep else compute_by / 1e9)
-                idle_ns = time.monotonic_ns() - t_f0  # woken early: mostly waiting for the answers
-                # lockstep, once a frame is lost: a lost answer is only replaced by the answer to
-                # this cycle's own SYNC, after it; waiting for it before the SYNC costs a timeout
-                lossy_lockstep = self.lockstep and missing > 0
-                if missing or (not self.lockstep and time.monotonic_ns() > compute_by):
-                    # not in time: SYNC on its deadline, then wait on and compute as without the lead
-                    t_w0 = time.monotonic_ns()
-                    self.pacer.wait(k)
-                    t_sync = time.monotonic_ns()
-                    waited_ns = t_sync - t_w0
-                    for bus in self.buses:
-                        bus.begin_cycle()
-                    sync_pending = False
-                    missing = self._collect(self._io_deadline(0.0, 1, t_sync / 1e9))
+                missing, sync_pending, waited_ns, idle_ns = self._feedback_before_sync(k, lockstep_wait, missing_before)
             else:
-                t_sync = time.monotonic_ns() / 1e9
+                t_sync = time.monotonic()
                 for bus in self.buses:
                     bus.begin_cycle()
                 missing = self._collect(self._io_deadline(lockstep_wait, missing_before, t_sync))
