@@ -9,8 +9,8 @@ every other frame it meets to the same decoder as the cyclic path. canopen thus 
 (expedited/segmented, abort codes), NMT commands, the object dictionary from the EDS and the
 PDO map writes, while the cyclic path (SYNC, RPDO1, TPDO1/2, EMCY, heartbeat) is our own lean code.
 Heartbeats both ways are drivers/cia402/heartbeat.py, checked after each drain of the receive
-queue; start-up per drive (SDO configuration read back, NMT start, the 402 enable sequence) is
-drivers/cia402/startup.py; the SYNC counter that spreads the TPDO2s is drivers/cia402/sync.py.
+queue; start-up per drive (SDO configuration read back, NMT start, the 402 enable sequence) and
+the disable steps are drivers/cia402/startup.py; the SYNC modes and counter, drivers/cia402/sync.py.
 This module keeps the frame dispatch and the cycle.
 """
 from __future__ import annotations
@@ -29,7 +29,7 @@ from drivers.cia402.codec import CobBase, NmtCommand, NmtState
 from drivers.cia402.heartbeat import DEFAULT_HEARTBEAT_MS, HostHeartbeats
 from drivers.cia402.host_canopen import SDO_ATTEMPTS, DriveSdo, HostNetwork, HostNode
 from drivers.cia402.objects import DEFAULT_EDS_PATH, Cia402Joint
-from drivers.cia402.startup import PDO_NOT_VALID, check_bus_options, configure_drive, enable_all
+from drivers.cia402.startup import PDO_NOT_VALID, check_bus_options, configure_drive, disable_all, enable_all
 from drivers.cia402.statemachine import Controlword, State402, decode_state
 from drivers.cia402.status import on_emcy, on_heartbeat, on_state_change
 from drivers.cia402.sync import SYNC_MODES, SyncProducer, tpdo2_start_values
@@ -384,14 +384,9 @@ class Cia402Bus:
         self._stopped = True
         self._active = False
         if self._started:
-            steps = (Controlword.ENABLE_OPERATION, Controlword.SHUTDOWN, Controlword.DISABLE_VOLTAGE)
             try:
-                for step, controlword in enumerate(steps):
-                    for i in range(len(self._joints)):
-                        if step == 0 and self._status[i].lifecycle != DriveLifecycle.ACTIVE:
-                            continue  # 0x0F would re-enable a drive in QUICK STOP ACTIVE
-                        self._send(self._rpdo_ids[i], codec.encode_rpdo1(controlword, 0))
-                    self._send_sync()
+                disable_all(self._rpdo_ids, [s.lifecycle == DriveLifecycle.ACTIVE for s in self._status],
+                            send=self._send, send_sync=self._send_sync)
                 for node in self._nodes:
                     node.nmt.send_command(NmtCommand.ENTER_PRE_OPERATIONAL)
             except can.CanError:

@@ -1,4 +1,5 @@
-"""Start-up of CiA 402 drives over SDO: bus options, per-drive configuration, the enable walk.
+"""Start-up and shut-down of CiA 402 drives: bus options, per-drive configuration over SDO, the
+enable walk, and the disable steps at stop.
 
 Apart from drivers.cia402.drive because none of it is the cyclic path: these functions take
 one drive's SDO access (`DriveSdo`: the joint, its canopen node, object reads and writes) and
@@ -18,7 +19,7 @@ from drivers.cia402 import codec
 from drivers.cia402.codec import CobBase, MappingEntry, NmtCommand, Od
 from drivers.cia402.host_canopen import DriveSdo
 from drivers.cia402.objects import Cia402Joint, check_joints
-from drivers.cia402.statemachine import State402, decode_state, next_controlword
+from drivers.cia402.statemachine import Controlword, State402, decode_state, next_controlword
 from drivers.errors import ConfigurationError, DriveTimeoutError, ProtocolDecodeError
 
 PDO_NOT_VALID = 0x80000000
@@ -192,3 +193,19 @@ def enable_all(
             send(rpdo_ids[i], codec.encode_rpdo1(sent[i], 0))
         send_sync()
         heartbeat()
+
+
+def disable_all(rpdo_ids: Sequence[int], active: Sequence[bool], *, send: Callable[[int, bytes], None],
+                send_sync: Callable[[], None]) -> None:
+    """Zero torque (0x0F, 0), then disable (0x06, then 0x00), each step latched by a SYNC.
+
+    Zero torque only to the drives that are active: 0x0F would re-enable a drive in QUICK STOP
+    ACTIVE. Raises what `send` raises (can.CanError), for the caller to count.
+    """
+    steps = (Controlword.ENABLE_OPERATION, Controlword.SHUTDOWN, Controlword.DISABLE_VOLTAGE)
+    for step, controlword in enumerate(steps):
+        for rpdo_id, is_active in zip(rpdo_ids, active):
+            if step == 0 and not is_active:
+                continue
+            send(rpdo_id, codec.encode_rpdo1(controlword, 0))
+        send_sync()
