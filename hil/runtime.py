@@ -110,6 +110,7 @@ class ControlLoop:
         # what the compute takes within a few hundred cycles
         self._compute_budget_ns = int(compute_lead * self.pacer.period_ns)
         self._lossy_lockstep = False  # lockstep, a frame was lost: compute after the SYNC from now on
+        self._feedback_late = False  # the last cycle's feedback was not all in before its SYNC
         # the command on stale feedback (default: the last one held, no decay)
         self.stale_hold = stale_hold or StaleHold(n_joints, None, hold_cycles=0, decay_cycles=1.0)
         self.q_start: np.ndarray | None = None
@@ -214,6 +215,7 @@ class ControlLoop:
                                 if self.lockstep else compute_by / 1e9)
         t_f1 = time.monotonic_ns()
         self._lossy_lockstep = self.lockstep and missing > 0
+        self._feedback_late = missing > 0
         if not missing and (self.lockstep or t_f1 <= compute_by):
             return 0, True, 0, t_f1 - t_f0
         self.pacer.wait(k)
@@ -256,7 +258,9 @@ class ControlLoop:
         # SYNC's answers) and compute; SYNC and the commands then go out back to back on it
         lead_ns = int(self.compute_lead * period_ns) if self._sync_last else 0
         while not self.stop_requested and (n_cycles is None or k < n_cycles):
-            late = self.pacer.wait(k, lead_ns)
+            # an answer that was late for the last cycle's compute is taken after its SYNC, so this
+            # cycle's one comes after this SYNC too (collect): wake on the deadline, as without the lead
+            late = self.pacer.wait(k, 0 if self._feedback_late else lead_ns)
             if not self.lockstep and late >= period_ns:
                 # woke a whole period (or more) late: those deadlines are gone. Running them
                 # back to back would leave no time for the drives to answer; skip to the current

@@ -32,14 +32,16 @@ RPDO1_IDS = (0x201, 0x202, 0x203)
 
 
 def run_demo(tmp_path: Path, config: Path, schedule: str, *, compute_lead: float | None = None,
-             clock: str = "lockstep") -> tuple[dict, object]:
-    tag = schedule if compute_lead is None else f"{schedule}_lead{compute_lead:g}"
+             clock: str = "lockstep", faults: tuple[str, ...] = ()) -> tuple[dict, object]:
+    tag = (schedule if compute_lead is None else f"{schedule}_lead{compute_lead:g}") + "".join(
+        f"_{f.split(':')[0]}" for f in faults)
     variant = config_variant(config, tmp_path, name=f"{config.stem}_{tag}", io_schedule=schedule,
                              compute_lead=compute_lead)
     summary = tmp_path / f"{tag}.json"
     proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--config", variant, "--duration", str(DURATION_S),
                            "--clock", clock, "--out", str(tmp_path / tag), "--json", str(summary),
-                           "--zenoh-listen", "tcp/127.0.0.1:0"], cwd=REPO, capture_output=True, text=True, timeout=240)
+                           "--zenoh-listen", "tcp/127.0.0.1:0", *(a for f in faults for a in ("--fault", f))],
+                          cwd=REPO, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(summary.read_text())
     return result, read_recording(result["recording"])
@@ -114,13 +116,18 @@ def test_cia402_compute_lead_in_realtime_falls_back_when_there_is_no_time(tmp_pa
     """Realtime: with the default lead at 1 kHz the feedback is in long before the compute must
     start, so cycles are computed before their SYNC; with a lead shorter than the compute every
     cycle falls back to SYNC on the deadline and the compute after it. Either way no feedback is
-    lost and the replay is exact."""
+    lost and the replay is exact. With frames dropped on the wire, a joint whose answer was lost
+    takes the next one after its SYNC (those cycles fall back too), and the run replays exactly."""
     early, _ = run_demo(tmp_path, CONFIGS / "arm3dof.toml", "overlapped", clock="realtime")
     short, _ = run_demo(tmp_path, CONFIGS / "arm3dof.toml", "overlapped", compute_lead=0.01, clock="realtime")
+    lossy, _ = run_demo(tmp_path, CONFIGS / "arm3dof.toml", "overlapped", clock="realtime",
+                        faults=("drop:0.01", "seed:3"))
     assert early["loop"]["computed_before_sync"] > 0
     assert short["loop"]["computed_before_sync"] == 0  # 10 µs of lead: less than any compute
     for result in (early, short):
         assert result["exit_code"] == 0 and result["loop"]["missing_frames"] <= 3, result["loop"]
+    assert lossy["exit_code"] == 0 and lossy["bus"]["injected"]["can0"]["dropped"] > 0, lossy["bus"]
+    for result in (early, short, lossy):
         assert replay(result["recording"]).identical
 
 
