@@ -89,10 +89,10 @@ class ControllerConfig:
     rate_hz: float = 1000.0
     params: dict[str, Any] = field(default_factory=dict)
     #: "sequential": read feedback, compute, send (one period from sample to actuation);
-    #: "overlapped": the compute overlaps the wire, at one period more of delay. CiA 402: SYNC
-    #: opens the cycle, the TPDOs read are the previous SYNC's, the RPDOs go out after the
-    #: compute (latched until the next SYNC); MIT: the command computed in a cycle goes out in
-    #: the next one, right after that cycle's replies are in (hil.buses.command_lag)
+    #: "overlapped": the compute overlaps the wire, at one period more of delay. CiA 402: the
+    #: TPDOs read are the previous SYNC's, the RPDOs follow SYNC (latched until the next one),
+    #: computed before it where compute_lead allows; MIT: the command computed in a cycle goes
+    #: out in the next one, right after that cycle's replies are in (hil.buses.command_lag)
     io_schedule: str = "sequential"
     #: share of the period the loop waits for feedback, from the cycle's start (realtime)
     collect_window: float = 0.9
