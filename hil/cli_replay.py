@@ -43,7 +43,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("replay", help="replay a recording's frames through the controller: bit-identical torques?")
-    p.add_argument("recording", help="run.mcap written by hil run / hil demo")
+    p.add_argument("recording", help="run.mcap written by hil run / hil demo, or its run directory")
     p.add_argument("--json", help="write {identical, cycles_compared, first_divergence, ...} here")
     p.add_argument("--config", help="service config to rebuild from (default: the one the recording names)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND[:ARGS]",

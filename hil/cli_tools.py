@@ -72,7 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_monitor)
 
     p = sub.add_parser("report", help="PNG plots and a markdown summary of a recorded run")
-    p.add_argument("recording", metavar="RUN.mcap")
+    p.add_argument("recording", metavar="RUN.mcap", help="the recording, or its run directory")
     p.add_argument("--out", required=True, metavar="DIR", help="directory for report.md and the PNGs")
     p.add_argument("--bitrate", type=float, default=None,
                    help="nominal bit rate for bus load [bit/s] (default: from the run's config, else 1e6)")

@@ -39,16 +39,26 @@ _READ_ERRORS = (McapError, struct.error, ValueError, EOFError, zlib.error, zstan
                 OverflowError)  # ValueError: CRC mismatch; ZstdError: corrupt chunk; OverflowError: bad length
 
 
+#: the recording's file in a run directory (hil.service writes it there)
+RUN_FILE = "run.mcap"
+
+
 class PartReader:
     """One MCAP file written by McapRecorder, decoded as it is read.
 
     Construction reads up to the first message after the ``hil.recording`` metadata, so
     :attr:`metadata` holds the start-of-file metadata (written before any message) at once.
+    A run directory (what ``hil demo --out`` and ``hil run --out`` write) stands for its run.mcap.
     :raises RecordingError: the file is missing, not MCAP, or not a hil recording.
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = os.fspath(path)
+        if os.path.isdir(self.path):
+            run = os.path.join(self.path, RUN_FILE)
+            if not os.path.isfile(run):
+                raise RecordingError(f"{self.path}: a directory without {RUN_FILE} (give the recording's file)")
+            self.path = run
         try:
             self._file = open(self.path, "rb")
         except OSError as err:

@@ -210,3 +210,14 @@ def test_the_release_margin_covers_the_sink_rings() -> None:
     from hil.sink import DEFAULT_CYCLE_CAPACITY
 
     assert DEFAULT_MARGIN_CYCLES >= 2 * DEFAULT_CYCLE_CAPACITY
+
+
+def test_a_run_directory_reads_as_its_run_mcap(original, tmp_path: Path) -> None:
+    """`hil demo --out DIR` writes DIR/run.mcap: DIR itself reads as that file, and a directory
+    without one is named, not reported as a file that cannot be opened."""
+    path, cycles, _ = original
+    rec = read_recording(path.parent)
+    assert rec.path == str(path)
+    assert np.array_equal(rec.cycles["q"], cycles["q"])
+    with pytest.raises(RecordingError, match="a directory without run.mcap"):
+        read_recording(tmp_path)
