@@ -99,7 +99,7 @@ class ControllerConfig:
     #: CiA 402, overlapped: the loop wakes this share of the period before each deadline, takes
     #: the feedback (the previous SYNC's answers) and computes, so that SYNC and the RPDOs go
     #: out back to back on the deadline (0: SYNC on waking, the compute after it)
-    compute_lead: float = 0.25
+    compute_lead: float = DEFAULT_COMPUTE_LEAD
     #: realtime: how long before each deadline the loop stops sleeping and spins [µs]
     #: (hil.pacing.DEFAULT_SPIN_NS: the CPU it burns is this times the rate)
     wake_spin_us: float = 60.0

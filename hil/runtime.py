@@ -185,19 +185,19 @@ class ControlLoop:
             missing += bus.collect(deadline)
         return missing
 
-    def _io_deadline(self, lockstep_wait: float, missing_before: int, t_sync: float | None) -> float:
+    def _io_deadline(self, lockstep_wait_s: float, t_sync: float) -> float:
         """Until when collect waits for feedback (time.monotonic() seconds).
 
-        lockstep: for the plant, but not again and again for a frame that did not come last
-        cycle. realtime: the replies need their wire time after the SYNC (or the cycle's
-        start) at ``t_sync``, wherever in the period that was: a late cycle overruns (counted;
-        the next deadline is then skipped) rather than run on feedback it did not wait for.
+        lockstep: ``lockstep_wait_s`` from now, for the plant. realtime: the replies need their
+        wire time after the SYNC (or the cycle's start) at ``t_sync``, wherever in the period
+        that was: a late cycle overruns (counted; the next deadline is then skipped) rather than
+        run on feedback it did not wait for.
         """
         if self.lockstep:
-            return time.monotonic() + (lockstep_wait if not missing_before else LOCKSTEP_RETRY_WAIT_S)
-        return (t_sync if t_sync is not None else time.monotonic()) + self.collect_window * self.pacer.period_ns / 1e9
+            return time.monotonic() + lockstep_wait_s
+        return t_sync + self.collect_window * self.pacer.period_ns / 1e9
 
-    def _feedback_before_sync(self, k: int, lockstep_wait: float, missing_before: int) -> tuple[int, bool, int, int]:
+    def _feedback_before_sync(self, k: int, lockstep_wait_s: float) -> tuple[int, bool, int, int]:
         """compute_lead: open cycle k without its SYNC and wait for the previous SYNC's answers
         until the compute must start to end by the deadline (lockstep: until the plant answered).
 
@@ -211,8 +211,7 @@ class ControlLoop:
             bus.take_feedback()
         compute_by = self.pacer.deadline_ns(k) - self._compute_budget_ns
         t_f0 = time.monotonic_ns()
-        missing = self._collect(self._io_deadline(lockstep_wait, missing_before, None)
-                                if self.lockstep else compute_by / 1e9)
+        missing = self._collect(time.monotonic() + lockstep_wait_s if self.lockstep else compute_by / 1e9)
         t_f1 = time.monotonic_ns()
         self._lossy_lockstep = self.lockstep and missing > 0
         self._feedback_late = missing > 0
@@ -222,11 +221,8 @@ class ControlLoop:
         t_sync = time.monotonic_ns()
         for bus in self.buses:
             bus.begin_cycle()
-        if self.lockstep:
-            deadline = time.monotonic() + LOCKSTEP_RETRY_WAIT_S
-        else:
-            deadline = t_sync / 1e9 + self.collect_window * self.pacer.period_ns / 1e9
-        return self._collect(deadline), False, t_sync - t_f1, t_f1 - t_f0
+        missing = self._collect(self._io_deadline(LOCKSTEP_RETRY_WAIT_S, t_sync / 1e9))
+        return missing, False, t_sync - t_f1, t_f1 - t_f0
 
     def _send(self, tau: np.ndarray, which: tuple[int, ...]) -> None:
         buses, parts = self.buses, self._parts
@@ -278,15 +274,16 @@ class ControlLoop:
             # that did not come last cycle: a dead drive must not stall the loop
             if self.lockstep and missing_before:  # frames do get lost on this bus: stop waiting long
                 lockstep_wait = min(lockstep_wait, LOCKSTEP_LOSSY_WAIT_S)
+            wait_s = lockstep_wait if not missing_before else LOCKSTEP_RETRY_WAIT_S
             waited_ns = idle_ns = 0
             sync_pending = self._sync_last and not self._lossy_lockstep
             if sync_pending:
-                missing, sync_pending, waited_ns, idle_ns = self._feedback_before_sync(k, lockstep_wait, missing_before)
+                missing, sync_pending, waited_ns, idle_ns = self._feedback_before_sync(k, wait_s)
             else:
                 t_sync = time.monotonic()
                 for bus in self.buses:
                     bus.begin_cycle()
-                missing = self._collect(self._io_deadline(lockstep_wait, missing_before, t_sync))
+                missing = self._collect(self._io_deadline(wait_s, t_sync))
             missing_before = missing
             if self._ahead:  # the previous cycle's command, as soon as this cycle's feedback is in
                 self._send(self.tau_cmd, self._ahead)

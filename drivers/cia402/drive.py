@@ -162,9 +162,13 @@ class Cia402Bus:
                 statusword, self._torque[i] = codec.decode_tpdo2(can_id, data)
                 self._on_statusword(i, statusword)
             elif kind == _KIND_EMCY:
-                self._on_emcy(i, codec.decode_emcy(can_id, data))
+                emcy = codec.decode_emcy(can_id, data)
+                self.counters.emcy += 1
+                on_emcy(self._status[i], emcy, self._state[i])
             elif kind == _KIND_HEARTBEAT:
-                self._on_heartbeat(i, codec.decode_heartbeat(can_id, data))
+                self._nmt[i] = nmt = codec.decode_heartbeat(can_id, data)
+                self._heartbeats.heard(i, nmt)
+                on_heartbeat(self._status[i], nmt)
             else:
                 self._network.notify(can_id, data, msg.timestamp)
         except ProtocolDecodeError:
@@ -176,15 +180,6 @@ class Cia402Bus:
             return
         self._state[i] = state
         on_state_change(self._status[i], state)
-
-    def _on_emcy(self, i: int, frame: codec.EmcyFrame) -> None:
-        self.counters.emcy += 1
-        on_emcy(self._status[i], frame, self._state[i])
-
-    def _on_heartbeat(self, i: int, state: NmtState) -> None:
-        self._nmt[i] = state
-        self._heartbeats.heard(i, state)
-        on_heartbeat(self._status[i], state)
 
     def _pump(self, done: Callable[[], bool], deadline: float) -> bool:
         """Receive and dispatch frames until done() or the deadline (start-up / SDO only)."""
@@ -269,7 +264,7 @@ class Cia402Bus:
         if self._pipelined or self._sync_ahead:
             self._sync()  # the first cycle reads the answers to this one
         else:
-            self._drain_late()
+            self._drain(cyclic=False)
             self._heartbeats.check(self._status)
 
     # --- cyclic ------------------------------------------------------------------------
@@ -306,8 +301,7 @@ class Cia402Bus:
             raise DriveError(f"bus {self.name}: take_feedback() needs sync 'ahead' (the overlapped schedule)")
         self._heartbeats.cycle()
         self._reset_fresh()
-        while (msg := self._bus.recv(0.0)) is not None:
-            self._on_frame(msg, cyclic=True)
+        self._drain(cyclic=True)
         self._feedback_taken = True
 
     def _reset_fresh(self) -> None:
@@ -316,13 +310,14 @@ class Cia402Bus:
             fresh[i] = False
         self._missing = len(fresh)
 
-    def _drain_late(self) -> None:
+    def _drain(self, *, cyclic: bool) -> None:
+        """Take every frame already queued (cyclic: this cycle's feedback; else counted late)."""
         while (msg := self._bus.recv(0.0)) is not None:
-            self._on_frame(msg, cyclic=False)
+            self._on_frame(msg, cyclic=cyclic)
 
     def _sync(self) -> None:
         """Take what is still queued (as late), then SYNC: the TPDOs after it are this cycle's."""
-        self._drain_late()
+        self._drain(cyclic=False)
         self._heartbeats.check(self._status)
         self._reset_fresh()
         self._send_sync()
