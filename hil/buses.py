@@ -110,14 +110,15 @@ def host_cyclic_bus(group: BusGroup, bus: can.BusABC, frame_sink: Any, *, io_sch
     from drivers.mit.drive import MitBus
 
     return MitBus(bus, mit_motors(group), name=group.bus.name, frame_sink=frame_sink, fd=group.bus.fd,
-                  reply_flavour=mit_flavour(group))
+                  reply_flavour=mit_flavour(group), commands_ahead=bool(command_lag("mit", io_schedule)))
 
 
 def command_lag(protocol: str, io_schedule: str) -> int:
     """How many cycles after its compute a command's frames go out on a bus of this protocol.
 
-    1 for MIT under the overlapped schedule: the previous cycle's command goes out as soon as
-    this cycle's replies are in, and the compute follows. 0 otherwise: CiA 402 overlaps the other
+    1 for MIT under the overlapped schedule: the previous cycle's command goes out as the cycle
+    opens, on its deadline, before the replies to the last ones are read (MitBus
+    commands_ahead); the compute follows. 0 otherwise: CiA 402 overlaps the other
     way round (the feedback is the previous SYNC's; the commands go out after the compute and are
     latched until the next SYNC). Either way overlapped is one period more from sample to
     actuation than sequential.

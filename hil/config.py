@@ -92,7 +92,7 @@ class ControllerConfig:
     #: "overlapped": the compute overlaps the wire, at one period more of delay. CiA 402: the
     #: TPDOs read are the previous SYNC's, the RPDOs follow SYNC (latched until the next one),
     #: computed before it where compute_lead allows; MIT: the command computed in a cycle goes
-    #: out in the next one, right after that cycle's replies are in (hil.buses.command_lag)
+    #: out as the next one opens, before its replies are read (hil.buses.command_lag)
     io_schedule: str = "sequential"
     #: share of the period the loop waits for feedback, from the cycle's start (realtime)
     collect_window: float = 0.9

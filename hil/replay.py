@@ -252,7 +252,9 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
                 j = side.command_joint(can_id)
                 if j is None or not side.is_command(data) or int(fr["stamp_ns"]) < startup_before:
                     continue
-                if not fed:  # the loop reads feedback before it sends: freeze it at the first command
+                # the loop reads feedback before it sends what it computed: freeze it at the first
+                # such command (a lagged bus's go out as the cycle opens, before the feedback)
+                if not fed and int(fr["bus"]) not in lagged:
                     gather(sides, parts, q, dq)
                     fed = True
                 commands.setdefault(int(ix[j]), data)

@@ -93,12 +93,16 @@ class ControlLoop:
         self.soft_start_s = soft_start_s
         self._emcy_seen = 0
         self.remote = remote  # hil.remote.RemoteControl: authenticated commands, applied between cycles
-        # per bus (hil.buses.command_lag): 1 = the command computed in a cycle is sent in the
-        # next one, right after that cycle's feedback is in, so the compute overlaps the wire
-        # (MIT, overlapped schedule); 0 = sent right after the compute
+        # per bus (hil.buses.command_lag): 1 = the command computed in a cycle is sent as the
+        # next one opens, before its feedback is read, so the compute overlaps the wire and the
+        # frames leave on the deadline (MIT, overlapped schedule); 0 = sent right after the compute
         lags = tuple(command_lag) or (0,) * len(self.buses)
         if len(lags) != len(self.buses) or not set(lags) <= {0, 1}:
             raise ValueError(f"command_lag: one 0 or 1 per bus ({len(self.buses)}), got {lags}")
+        for bus, lag in zip(self.buses, lags):  # its replies are due a cycle later only if it knows
+            if getattr(bus, "commands_ahead", False) != bool(lag):
+                raise ValueError(f"command_lag {lag} on bus {getattr(bus, 'name', '?')}, whose commands_ahead is "
+                                 f"{getattr(bus, 'commands_ahead', False)}: the two must agree")
         self._ahead = tuple(i for i, lag in enumerate(lags) if lag)  # sent before the compute
         self._after = tuple(i for i, lag in enumerate(lags) if not lag)  # sent after it
         self.collect_window = collect_window
@@ -283,10 +287,10 @@ class ControlLoop:
                 t_sync = time.monotonic()
                 for bus in self.buses:
                     bus.begin_cycle()
+                if self._ahead:  # the previous cycle's command, on the deadline, before the feedback
+                    self._send(self.tau_cmd, self._ahead)
                 missing = self._collect(self._io_deadline(wait_s, t_sync))
             missing_before = missing
-            if self._ahead:  # the previous cycle's command, as soon as this cycle's feedback is in
-                self._send(self.tau_cmd, self._ahead)
             self._gather()
             self._check_drives(k)
             t_c0 = time.monotonic_ns()

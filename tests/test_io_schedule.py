@@ -2,7 +2,7 @@
 which cycle's command each frame on the wire carries, and in which order the frames go out.
 
 sequential: the command computed in cycle k goes out in cycle k. overlapped, MIT: it goes out
-in cycle k + 1, right after that cycle's replies are read; overlapped, CiA 402: it goes out in
+as cycle k + 1 opens, before that cycle's replies are read; overlapped, CiA 402: it goes out in
 cycle k after the compute, but the feedback it was computed from answers the SYNC of cycle
 k - 1 (SYNC opens each cycle). Either way the compute overlaps the wire. The recorded frames are
 decoded with the drivers' own codecs and matched against the recorded tau_cmd, shifted by 0 and
@@ -150,4 +150,7 @@ def test_mit_commands_go_out_in_the_cycle_the_schedule_says(tmp_path: Path, sche
     assert right > 0.99 and wrong < 0.5, (right, wrong)
     assert replay(result["recording"]).identical
     order = tx_order(rec, 500)
-    assert order == ["rx"] * 3 + list(ids), order  # replies read, then the commands
+    if schedule == "overlapped":  # the previous cycle's commands on the deadline, then the replies read
+        assert order == list(ids) + ["rx"] * 3, order
+    else:  # the replies read, then the commands computed from them
+        assert order == ["rx"] * 3 + list(ids), order

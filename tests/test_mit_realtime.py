@@ -169,13 +169,13 @@ class Device:
             self.group.handle(msg, time.monotonic())
 
 
-@pytest.fixture
-def pair() -> Iterator[tuple[MitBus, Device]]:
+def open_pair(*, commands_ahead: bool = False) -> Iterator[tuple[MitBus, Device]]:
     channel = f"mit-rt-{uuid.uuid4().hex}"
     host_bus = can.Bus(interface="virtual", channel=channel)
     dev_bus = can.Bus(interface="virtual", channel=channel)
     motors = [MitMotor("j1", 1, AK80_9, gear_ratio=4.0), MitMotor("j2", 2, AK80_9, gear_ratio=4.0)]
-    host, dev = MitBus(host_bus, motors, name="test"), Device(dev_bus, motors)
+    host = MitBus(host_bus, motors, name="test", commands_ahead=commands_ahead)
+    dev = Device(dev_bus, motors)
     try:
         starter = threading.Thread(target=lambda: dev.answer(dev.take(2)))  # the ENTER_MOTOR_MODE frames
         starter.start()
@@ -185,6 +185,17 @@ def pair() -> Iterator[tuple[MitBus, Device]]:
     finally:
         host_bus.shutdown()
         dev_bus.shutdown()
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[MitBus, Device]]:
+    yield from open_pair()
+
+
+@pytest.fixture
+def ahead_pair() -> Iterator[tuple[MitBus, Device]]:
+    """The overlapped schedule's host: each cycle sends first, then collects."""
+    yield from open_pair(commands_ahead=True)
 
 
 def feedback_torque(host: MitBus) -> np.ndarray:
@@ -257,3 +268,82 @@ def test_a_written_off_reply_that_comes_after_all_is_not_mistaken_for_the_next(p
     dev.answer(dev.take(2))
     assert host.collect(time.monotonic() + WAIT) == 0
     assert close_to(feedback_torque(host), [9.0, 10.0], host)
+
+
+def ahead_cycle(host: MitBus, cmd: list[float], deadline: float = WAIT) -> int:
+    """One overlapped cycle as the loop runs it: open, send the commands, then collect."""
+    host.begin_cycle()
+    host.send_torques(cmd)
+    return host.collect(time.monotonic() + deadline)
+
+
+def test_commands_ahead_the_collect_takes_the_answers_to_the_last_cycles_commands(
+        ahead_pair: tuple[MitBus, Device]) -> None:
+    """The answers to this cycle's commands are already queued when the collect runs (the
+    device answers at once): it must still stop at the answers to the last cycle's."""
+    host, dev = ahead_pair
+    previous = [0.0, 0.0]  # the feedback before the first cycle: the start state, no torque
+    for k in range(6):
+        cmd = [1.0 + 2 * k, -2.0 - 2 * k]
+        host.begin_cycle()
+        host.send_torques(cmd)
+        dev.answer(dev.take(2))  # answered before the host reads anything
+        assert host.collect(time.monotonic() + WAIT) == 0
+        assert close_to(feedback_torque(host), previous, host), (k, feedback_torque(host), previous)
+        previous = cmd
+    extra = host.counters.extra
+    assert extra["late_replies"] == 0 and extra["replies_written_off"] == 0, extra
+    assert host.counters.missing == 0
+
+
+def test_commands_ahead_a_late_reply_costs_one_held_cycle_not_a_period_of_delay(
+        ahead_pair: tuple[MitBus, Device]) -> None:
+    host, dev = ahead_pair
+    assert ahead_cycle(host, [1.0, 2.0]) == 0
+    dev.answer(dev.take(2))
+    assert ahead_cycle(host, [3.0, 4.0]) == 0  # reads the answers to [1, 2]
+    j1, j2 = dev.take(2)
+    dev.answer([j1])  # j2's answer to [3, 4] is late
+    assert ahead_cycle(host, [5.0, 6.0], SHORT) == 1  # (the collect does not wait for [5, 6]'s answers)
+    assert host.missing_joints() == ("j2 (id 0x2)",)
+    dev.answer([j2] + dev.take(2))  # the late one, then the answers to [5, 6]
+    assert ahead_cycle(host, [7.0, 8.0]) == 0
+    # j2 owed the answers to [3, 4] and [5, 6]: both read, the newer is the feedback
+    assert close_to(feedback_torque(host), [5.0, 6.0], host)
+    dev.answer(dev.take(2))
+    assert ahead_cycle(host, [9.0, 10.0]) == 0
+    assert close_to(feedback_torque(host), [7.0, 8.0], host)  # one cycle behind the commands, as before
+    extra = host.counters.extra
+    assert extra["late_replies"] == 0 and extra["replies_written_off"] == 0, extra
+    assert host.counters.missing == 1
+
+
+def test_commands_ahead_a_lost_reply_is_written_off_and_the_order_holds(
+        ahead_pair: tuple[MitBus, Device], monkeypatch: pytest.MonkeyPatch) -> None:
+    import drivers.mit.drive as drive
+
+    monkeypatch.setattr(drive, "LOST_AFTER_S", math.inf)  # realtime: the deadlines-in-a-row rule
+    host, dev = ahead_pair
+    ahead_cycle(host, [1.0, 2.0])
+    j1, _lost = dev.take(2)
+    dev.answer([j1])
+    assert ahead_cycle(host, [3.0, 4.0], SHORT) == 1
+    sent = [3.0, 4.0]
+    for n in range(drive.LOST_AFTER + 2):
+        dev.answer(dev.take(2))
+        cmd = [5.0 + 2 * n, 6.0 + 2 * n]
+        assert ahead_cycle(host, cmd, SHORT) == 0  # j2 answers, owing one reply it will never send
+        assert close_to(feedback_torque(host), sent, host), (n, feedback_torque(host), sent)
+        sent = cmd
+    extra = host.counters.extra
+    assert extra["replies_written_off"] == 1 and extra["late_replies"] == 0, extra
+
+
+def test_a_loop_refuses_a_command_lag_its_bus_does_not_follow() -> None:
+    from hil.runtime import ControlLoop
+
+    bus = MitBus(can.Bus(interface="virtual", channel=f"mit-lag-{uuid.uuid4().hex}"),
+                 [MitMotor("j1", 1, AK80_9)], name="can7")
+    with pytest.raises(ValueError, match="can7"):
+        ControlLoop(buses=[bus], joint_map=None, controller=None, reference=None, supervisor=None, pacer=None,
+                    sink=None, frames=None, n_joints=1, collect_timeout_s=1.0, lockstep=False, command_lag=(1,))

@@ -30,6 +30,13 @@ unaccounted for, ``collect`` also reads what is already queued once its wait is 
 a written-off reply that came after all cannot leave the answer to the last command unread
 behind it.
 
+Commands sent ahead (the overlapped schedule: a cycle sends its commands first and then
+collects the answers to the previous cycle's): their replies are not due at this cycle's
+deadline but at the next one (``sent(i)`` with ``ahead``): they are held apart until
+``begin_cycle`` makes them due, and a reply that comes while only they are outstanding answers
+one of them early (the newest state). So the collect waits for exactly the answers to the
+last cycle's commands, however close behind them the new ones go out.
+
 Every frame of a 1 kHz loop passes through here, so the state is plain lists and ints updated
 in place, and each frame costs one method call (``expect`` or ``on_reply``).
 """
@@ -67,12 +74,16 @@ class ReplyAccounts:
 
     :param motors: the bus's motors, in joint order (their torque ranges set the limp floor).
     :param counters: the bus's counters (late and written-off replies are counted in ``extra``).
+    :param ahead: cyclic commands go out before the collect of their cycle; their replies are
+        due at the next cycle's (module doc).
     """
 
-    __slots__ = ("n_missing", "n_extra", "unaccounted", "_n", "_counters", "_owed", "_heard", "_short", "_stale",
-                 "_extra", "_irregular", "_unsent", "_any_unsent", "_limp", "_limp_floor")
+    __slots__ = ("n_missing", "n_extra", "unaccounted", "ahead", "_n", "_counters", "_owed", "_heard", "_short",
+                 "_stale", "_extra", "_irregular", "_unsent", "_any_unsent", "_limp", "_limp_floor", "_early",
+                 "_any_early", "_unsent_early", "_any_unsent_early")
 
-    def __init__(self, motors: Sequence[MitMotor], counters: BusCounters) -> None:
+    def __init__(self, motors: Sequence[MitMotor], counters: BusCounters, *, ahead: bool = False) -> None:
+        self.ahead = ahead
         self._n = len(motors)
         self._counters = counters
         # per motor: the command (joint side) below which a reply's torque is not judged
@@ -93,6 +104,10 @@ class ReplyAccounts:
         self._irregular = False  # stale flags or short counts set at a deadline: to clear at a clean one
         self._unsent = [False] * n  # per motor: its last command could not be sent
         self._any_unsent = False
+        self._early = [0] * n  # ahead: per motor, this cycle's commands (replies due next cycle) not answered
+        self._any_early = False
+        self._unsent_early = [False] * n  # ahead: per motor, this cycle's command could not be sent
+        self._any_unsent_early = False
         self._limp = [0] * n  # per motor: replies in a row that reported (almost) none of the command
 
     def expect(self, i: int) -> None:
@@ -101,15 +116,46 @@ class ReplyAccounts:
             self.n_missing += 1
         self._owed[i] += 1
 
+    def sent(self, i: int) -> None:
+        """A cyclic command went out to motor i: its reply is due at this cycle's deadline, or
+        (``ahead``) at the next one's."""
+        if self.ahead:
+            self._early[i] += 1
+            self._any_early = True
+        else:
+            self.expect(i)
+
+    def begin_cycle(self) -> None:
+        """ahead: a new cycle; the replies to the last cycle's commands are now due."""
+        if not self.ahead:
+            return
+        if self._any_early:
+            owed, early = self._owed, self._early
+            for i, n in enumerate(early):
+                if n:
+                    if not owed[i]:
+                        self.n_missing += 1
+                    owed[i] += n
+                    early[i] = 0
+            self._any_early = False
+        if self._any_unsent or self._any_unsent_early:
+            self._unsent, self._unsent_early = self._unsent_early, [False] * self._n
+            self._any_unsent, self._any_unsent_early = self._any_unsent_early, False
+
     def begin_commands(self) -> None:
-        """A new round of cyclic commands: forget which of the last round could not be sent."""
-        if self._any_unsent:
+        """A new round of cyclic commands: forget which of the last round could not be sent
+        (ahead: begin_cycle does, a cycle later)."""
+        if self._any_unsent and not self.ahead:
             self._unsent = [False] * self._n
             self._any_unsent = False
 
     def not_sent(self, i: int) -> None:
-        """Motor i's cyclic command is not on the wire: no answer to wait for, but next cycle's
-        feedback is stale."""
+        """Motor i's cyclic command is not on the wire: no answer to wait for, but the feedback
+        of the cycle its answer was due in is stale."""
+        if self.ahead:
+            self._unsent_early[i] = True
+            self._any_unsent_early = True
+            return
         self._unsent[i] = True
         self._any_unsent = True
 
@@ -131,6 +177,8 @@ class ReplyAccounts:
             self._owed[i] = owed - 1
             if owed == 1:
                 self.n_missing -= 1
+        elif self._early[i]:  # ahead: an early answer to this cycle's command, the newest state
+            self._early[i] -= 1
         else:  # the answer to a frame whose reply was written off: late, and the newest state
             self._counters.extra["late_replies"] += 1
             if self.unaccounted:

@@ -1,8 +1,11 @@
 """Host side of the MIT protocol: the motors of one CAN bus, run cyclically (drivers.base.CyclicBus).
 
-Cycle k, as the loop calls it: ``begin_cycle()`` (nothing: MIT has no SYNC), ``collect(deadline)``
+Cycle k, as the loop calls it: ``begin_cycle()`` (MIT has no SYNC), ``collect(deadline)``
 (the replies to cycle k-1's commands), ``feedback(...)``, controller step, ``send_torques(τ_k)``
-(one command per motor; each motor applies it on receipt and answers at once).
+(one command per motor; each motor applies it on receipt and answers at once). With
+``commands_ahead`` (the overlapped schedule) a cycle sends its commands right after
+``begin_cycle``, before its collect, and their replies are due at the next cycle's collect: the
+commands leave on the deadline whenever the last replies come (drivers.mit.accounting).
 
 One-period state delay: a motor answers a command with the state it had when the command
 arrived, and the host reads that answer at the next cycle. So the state used at cycle k is
@@ -64,6 +67,7 @@ class MitBus:
     :param set_zero_on_start: send SET_ZERO after entering motor mode. Off by default: zeroing
         redefines the arm's joint angles, never do it silently on a real arm.
     :param clear_errors_on_start: send Damiao CLEAR_ERROR before entering motor mode.
+    :param commands_ahead: each cycle's commands go out before its collect (module doc).
     """
 
     def __init__(
@@ -77,6 +81,7 @@ class MitBus:
         fd: bool = False,
         set_zero_on_start: bool = False,
         clear_errors_on_start: bool = False,
+        commands_ahead: bool = False,
     ) -> None:
         if not motors:
             raise DriveError(f"MitBus {name}: no motors")
@@ -97,8 +102,11 @@ class MitBus:
         self._q = [0.0] * n
         self._dq = [0.0] * n
         self._tau = [0.0] * n
-        self._replies = ReplyAccounts(self.motors, self.counters)  # what each motor owes, limp counts
+        self.commands_ahead = commands_ahead
+        # what each motor owes, limp counts
+        self._replies = ReplyAccounts(self.motors, self.counters, ahead=commands_ahead)
         self._sent_at = 0.0  # monotonic time of the last send_torques
+        self._due_sent_at = 0.0  # ... of the commands whose replies the next collect waits for
         # per motor: the last commanded torque (joint side), judged against the replies' torque
         self._cmd = [0.0] * n
         self._to_joint = [m.direction * m.gear_ratio for m in self.motors]
@@ -265,7 +273,11 @@ class MitBus:
         self._active = True
 
     def begin_cycle(self) -> None:
-        """Nothing to do: MIT motors answer each command, there is no SYNC."""
+        """No SYNC: MIT motors answer each command. commands_ahead: the replies to the last
+        cycle's commands are now due."""
+        if self.commands_ahead:
+            self._replies.begin_cycle()
+            self._due_sent_at = self._sent_at
 
     def collect(self, deadline: float) -> int:
         """Receive the replies to the previous cycle's commands (one-period delay, see module doc).
@@ -282,7 +294,7 @@ class MitBus:
         if replies.unaccounted:
             self._drain()
         # the clock is read only when some motor owes (not in the usual cycle)
-        overdue = bool(replies.n_missing) and time.monotonic() - self._sent_at >= LOST_AFTER_S
+        overdue = bool(replies.n_missing) and time.monotonic() - self._due_sent_at >= LOST_AFTER_S
         missing = replies.settle(overdue)
         if missing:
             self.counters.missing += missing
@@ -312,6 +324,8 @@ class MitBus:
         fd = self.fd
         replies = self._replies
         self._sent_at = time.monotonic()
+        if not self.commands_ahead:
+            self._due_sent_at = self._sent_at
         replies.begin_commands()
         send = self._send
         Message = can.Message
@@ -332,7 +346,7 @@ class MitBus:
             self._cmd[i] = t * self._to_joint[i]
             if send(Message(arbitration_id=m.motor_id, data=head + bytes((nibble | (code >> 8), code & 0xFF)),
                             is_extended_id=False, is_fd=fd, bitrate_switch=fd), cyclic=True):
-                replies.expect(i)
+                replies.sent(i)
             else:  # not on the wire: no answer to wait for, but next cycle's feedback is stale
                 replies.not_sent(i)
 
