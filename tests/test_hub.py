@@ -80,6 +80,22 @@ def test_standard_beats_extended_at_equal_base_id(sock: str, buses: list[HubBus]
         (0x100 << 18, True, False)]
 
 
+def test_realtime_hub_learns_its_spin_from_its_own_sleeps(sock: str, buses: list[HubBus]) -> None:
+    """The spin before each end of frame starts at spin_s and moves with what the hub's own
+    sleeps overshoot (virtual_bus.spin), never above spin_s; virtual timing does not spin."""
+    ceiling = 200e-6  # above any wake-up this machine makes: the learnt spin comes down from it
+    with Hub(sock, bitrate=125_000, spin_s=ceiling) as hub:
+        assert hub.stats()["spin_us"] == pytest.approx(ceiling * 1e6)
+        tx, rx = open_bus(buses, sock), open_bus(buses, sock)
+        for _ in range(400):  # 400 sleeps towards an end of frame, one frame at a time
+            tx.send(std(0x123, 8))
+            recv_n(rx, 1)
+        learnt = hub.stats()["spin_us"]
+    assert 0 < learnt < ceiling * 1e6
+    with Hub(str(Path(sock).with_suffix(".v")), timing="virtual") as virtual:
+        assert virtual.stats()["spin_us"] is None
+
+
 def test_virtual_timing_load_accounting_is_exact(sock: str, buses: list[HubBus]) -> None:
     frames = [std(0x080, 0), std(0x201, 4), std(0x181, 8),
               can.Message(arbitration_id=0x1234567, is_extended_id=True, data=bytes(8))] * 25

@@ -10,7 +10,8 @@ sender if it asked for its own messages), stamped with the end-of-frame time.
 Clocks: the bus clock runs from 0.0 at open() (kept relative, so sums of frame times stay
 exact to the ns). ``timing="realtime"``: it is wall time, and delivered timestamps are
 ``epoch + bus time`` (epoch seconds like SocketCAN's, with a double's ~0.25 µs resolution); waits
-precisely for each end of frame (select until ``spin_s`` before, then poll). Arrival times
+precisely for each end of frame (select until a spin before, then poll; the spin follows what the
+select()s here overshoot, at most ``spin_s``: virtual_bus.spin). Arrival times
 come from the kernel (SO_TIMESTAMPNS), so a late hub wake-up changes when frames are *handed
 out*, never their modelled order or timestamps. ``timing="virtual"``: no waiting; the bus clock
 starts at 0.0 and advances only by bus occupancy; pending frames go out at once, still in
@@ -55,6 +56,7 @@ from virtual_bus import wire
 from virtual_bus.errors import HubError
 from virtual_bus.faults import BUS_ERROR_FRAME, BUS_OFF_FRAME, FaultConfig, FaultInjector, Outcome
 from virtual_bus.hub_control import HubControl, read_hub_stats
+from virtual_bus.spin import SpinEstimate
 from virtual_bus.hub_sockets import Client, HubSockets
 from virtual_bus.hub_wire import (Corrupted, Dropped, FrameInfo, FrameTimes, Pending,
                                   arbitration_key)
@@ -94,6 +96,8 @@ class Hub(HubSockets, HubControl):
         self.faults = faults or FaultConfig()
         self.window_s, self.tx_fifo_len = window_s, tx_fifo_len
         self.rx_buffer_bytes, self.spin_s = rx_buffer_bytes, spin_s
+        self.spin = SpinEstimate(spin_s)  # the spin before each end of frame: learnt, at most spin_s
+        self._sleep_until = 0.0  # realtime: when the last timed select was to end (0: none)
         self._realtime = timing == "realtime"
         self._inj = FaultInjector(self.faults) if self.faults.active else None
         self._listener: socket.socket | None = None
@@ -153,6 +157,10 @@ class Hub(HubSockets, HubControl):
                 c.fileno for c in self._clients if len(c.fifo) < self.tx_fifo_len]
             self._rlist_dirty = False
         readable = _select(self._rlist, (), (), timeout)[0]
+        if self._sleep_until:  # a sleep towards an end of frame: how late did it end?
+            if not readable:
+                self.spin.observe(self._wall() - self._sleep_until)
+            self._sleep_until = 0.0
         if readable:
             by_fd = self._by_fd
             for fd in readable:
@@ -195,8 +203,10 @@ class Hub(HubSockets, HubControl):
                 return None
         wall = self._wall
         remaining = t - wall()
-        if remaining > self.spin_s:
-            return remaining - self.spin_s
+        spin = self.spin.spin_s
+        if remaining > spin:
+            self._sleep_until = t - spin
+            return remaining - spin
         while remaining > 0:
             remaining = t - wall()
         if inflight is not None:

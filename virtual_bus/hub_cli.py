@@ -30,7 +30,8 @@ def run_hub(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--stats-json", default=None, help="write the final stats here on exit")
     p.add_argument("--window", type=float, default=1.0, help="bus load window, s")
     p.add_argument("--spin-us", type=float, default=DEFAULT_SPIN_S * 1e6,
-                   help="realtime: poll instead of sleeping this long before each end of frame")
+                   help="realtime: poll instead of sleeping at most this long before each end of frame "
+                        "(the spin follows the overshoot of the hub's own sleeps: virtual_bus/spin.py)")
     p.add_argument("--priority", type=int, default=0,
                    help="SCHED_FIFO priority of the hub (0 = normal): the wire must not wait for a CPU")
     args = p.parse_args(argv)

@@ -21,6 +21,7 @@ if TYPE_CHECKING:
 
     from virtual_bus.faults import FaultConfig, FaultInjector
     from virtual_bus.hub_sockets import Client
+    from virtual_bus.spin import SpinEstimate
 
 
 class HubControl:
@@ -43,6 +44,7 @@ class HubControl:
     drops: dict[str, int]
     retransmissions: int
     bus_off: bool
+    spin: SpinEstimate
     _realtime: bool
     _inj: FaultInjector | None
     _all: list[Client]
@@ -109,6 +111,7 @@ class HubControl:
             "retransmissions": self.retransmissions, "bus_off": self.bus_off,
             "fault_config": self.faults.to_dict() if self._inj else None, "faults": faults,
             "clients": [c.info() for c in self._all],
+            "spin_us": self.spin.spin_s * 1e6 if self._realtime else None,  # the learnt spin now
         }
 
 
