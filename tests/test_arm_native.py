@@ -124,6 +124,27 @@ def test_no_disturbance_and_odd_durations_match_too() -> None:
 
 
 @built
+@pytest.mark.parametrize("disturbed", [False, True])
+def test_native_prediction_gives_the_python_formula_numbers_to_rounding(disturbed: bool) -> None:
+    """The realtime MIT answers' prediction (ArmPlant.predicted), across the disturbance's step
+    at 5 s, over spans up to a round's."""
+    model = RobotModel.from_urdf(URDF / "arm3dof_load.urdf")
+    d = ScenarioDisturbance.ismc(3) if disturbed else None
+    native = ArmPlant(model, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], disturbance=d, native=True)
+    python = ArmPlant(model, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], disturbance=d, native=False)
+    rng = np.random.default_rng(3)
+    moved = 0.0
+    for _ in range(200):
+        q, dq, tau = rng.uniform(-2, 2, 3), rng.uniform(-8, 8, 3), rng.uniform(-30, 30, 3)
+        t, span = 5.0 + rng.uniform(-1e-3, 1e-3), rng.uniform(1e-5, 8e-4)
+        (qn, dqn), (qp, dqp) = native.predicted(t, q, dq, span, tau), python.predicted(t, q, dq, span, tau)
+        np.testing.assert_allclose(qn, qp, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(dqn, dqp, rtol=1e-12, atol=1e-12)
+        moved = max(moved, float(np.abs(dqn - dq).max()))
+    assert moved > 1e-3  # the accelerations count
+
+
+@built
 def test_other_disturbances_use_the_python_loops_and_the_switch_is_honoured(monkeypatch: pytest.MonkeyPatch) -> None:
     model = RobotModel.from_urdf(URDF / "paper2dof.urdf")
     assert ArmPlant(model, [0.0, 0.0], [0.0, 0.0], disturbance=lambda t: np.zeros(2)).backend == "python"

@@ -21,6 +21,9 @@
 //   rk4(model, q, v, tau, t0, h, n_sub, out) -> finite        classical RK4, n_sub sub-steps of h
 //   ab4(model, q, v, tau, t0, h, n_sub, out) -> finite        RK4 for three sub-steps, then AB4
 //       τ held from t0; out: 2 × n, the final [q, v]; the result says whether it is finite.
+//   predict(model, q, v, tau, t0, span, out) -> finite      the arm `span` after (q, v) on τ:
+//       accelerations at both ends (the far one at the Taylor-predicted state) taken to vary
+//       linearly (virtual_bus.mit_realtime: the realtime MIT answers), numpy's order of operations.
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
@@ -330,6 +333,25 @@ PyObject* py_hold(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   return finish(call);
 }
 
+PyObject* py_predict(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
+  Call call;
+  double t0 = 0.0, span = 0.0;
+  if (!parse(args, nargs, 7, 2, call) || !finite_number(args[4], "t0", t0) || !finite_number(args[5], "span", span))
+    return nullptr;
+  Plant& p = *call.plant;
+  p.q = ConstMap(call.q.data(), p.n);
+  p.v = ConstMap(call.v.data(), p.n);
+  p.stage_inputs(call.tau.data(), t0, 2.0 * span, 1);  // τ − D at t0, t0 + span (and t0 + 2·span)
+  p.a1 = p.accel(p.q, p.v, p.row(0));
+  p.qs = p.q + span * (p.v + (0.5 * span) * p.a1);
+  p.vs = p.v + span * p.a1;
+  p.a2 = p.accel(p.qs, p.vs, p.row(1));
+  Map out(call.out.data(), 2 * p.n);
+  out.head(p.n) = p.q + span * (p.v + (span / 6.0) * (2.0 * p.a1 + p.a2));
+  out.tail(p.n) = p.v + (0.5 * span) * (p.a1 + p.a2);
+  return PyBool_FromLong(out.allFinite() ? 1 : 0);
+}
+
 // C++ exceptions (Pinocchio's argument checks, allocation) become ValueError / MemoryError.
 template <PyObject* (*F)(PyObject*, PyObject* const*, Py_ssize_t)>
 PyObject* guarded(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
@@ -357,6 +379,8 @@ PyMethodDef kMethods[] = {
                "rk4(model, q, v, tau, t0, h, n_sub, out) -> finite: classical RK4 over the sub-steps"),
     HIL_METHOD("ab4", py_hold<&Plant::ab4>,
                "ab4(model, q, v, tau, t0, h, n_sub, out) -> finite: RK4 for three sub-steps, then Adams-Bashforth 4"),
+    HIL_METHOD("predict", py_predict,
+               "predict(model, q, v, tau, t0, span, out) -> finite: the arm span later, accelerations linear"),
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "_arm_native",

@@ -183,6 +183,21 @@ class ArmPlant:
             return np.zeros(self.n_joints)
         return np.asarray(self._disturbance(t), dtype=float)
 
+    def predicted(self, t: float, q: np.ndarray, dq: np.ndarray, span: float,
+                  tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The arm `span` after state (t, q, dq) on `tau` held, not integrated: the accelerations
+        at both ends (the far one at the Taylor-predicted state) taken to vary linearly; velocity
+        error O(span³) (virtual_bus.mit_realtime). Two ABA calls, compiled where the holds are."""
+        if self._native is not None:
+            out = np.empty((2, self.n_joints))
+            if not self._native.predict(self._native_model, q, dq, tau, t, span, out):
+                raise PlantError(f"predicted state non-finite at t={t:.6f} s + {span:.6f} s (tau={tau.tolist()})")
+            return out[0], out[1]
+        fd = self.model.forward_dynamics
+        a0 = fd(q, dq, tau - self.disturbance_at(t))
+        a1 = fd(q + span * (dq + (0.5 * span) * a0), dq + span * a0, tau - self.disturbance_at(t + span))
+        return q + span * (dq + (span / 6.0) * (2.0 * a0 + a1)), dq + (0.5 * span) * (a0 + a1)
+
     def advance_to(self, t_target: float, tau: Sequence[float] | np.ndarray) -> None:
         """Hold τ from the current time until ``t_target``.
 

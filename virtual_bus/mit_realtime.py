@@ -46,12 +46,9 @@ def predicted(plant: ArmPlant, braked: np.ndarray, t: float, q: np.ndarray, dq: 
               tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The arm `span` after state (t, q, dq) on `tau` (`braked` joints stay where they are
     held): the accelerations at both ends (the far one at the Taylor-predicted state), taken
-    to vary linearly over the span; velocity error O(span³)."""
-    fd = plant.model.forward_dynamics
-    a0 = fd(q, dq, tau - plant.disturbance_at(t))
-    a1 = fd(q + span * (dq + (0.5 * span) * a0), dq + span * a0, tau - plant.disturbance_at(t + span))
-    q_next = q + span * (dq + (span / 6.0) * (2.0 * a0 + a1))
-    dq_next = dq + (0.5 * span) * (a0 + a1)
+    to vary linearly over the span; velocity error O(span³) (ArmPlant.predicted: compiled
+    where the plant's holds are, two ABA calls and no NumPy in between)."""
+    q_next, dq_next = plant.predicted(t, q, dq, span, tau)
     if braked.any():
         q_next[braked] = q[braked]
         dq_next[braked] = 0.0
