@@ -85,6 +85,7 @@ class Emulator(RunLoop):
         # holding brakes: a joint whose drive is not enabled is held where it was when the
         # drive let go (real arms brake on disable and on fault)
         self._braked = np.ones(plant.q.size, dtype=bool)
+        self._enabled_key = b""  # _update_brakes: the drives' enabled flags it last saw (bytes)
         self._brake_q = plant.q
         self._faults = sorted(faults, key=lambda f: f.at_s)
         self.fired: list[DriveFaultEvent] = []
@@ -168,12 +169,16 @@ class Emulator(RunLoop):
             eb.group.set_state(q[ix], dq[ix])
 
     def _update_brakes(self) -> None:
-        enabled = np.zeros(self._braked.size, dtype=bool)
         if self._whole:
-            enabled[:] = self.buses[0].group.enabled()
+            enabled = np.asarray(self.buses[0].group.enabled(), dtype=bool)
         else:
+            enabled = np.zeros(self._braked.size, dtype=bool)
             for eb, ix in zip(self.buses, self._ix):
                 enabled[ix] = eb.group.enabled()
+        key = enabled.tobytes()
+        if key == self._enabled_key:  # as at the last call: _braked is ~enabled already (hot path)
+            return
+        self._enabled_key = key
         engage = ~enabled & ~self._braked
         if engage.any():
             self._brake_q[engage] = self.plant.q[engage]
