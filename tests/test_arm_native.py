@@ -142,6 +142,8 @@ def test_native_prediction_gives_the_python_formula_numbers_to_rounding(disturbe
         np.testing.assert_allclose(dqn, dqp, rtol=1e-12, atol=1e-12)
         moved = max(moved, float(np.abs(dqn - dq).max()))
     assert moved > 1e-3  # the accelerations count
+    with pytest.raises(PlantError, match="prediction .* refused.*span"):
+        native.predicted(5.0, q, dq, float("nan"), tau)
 
 
 @built

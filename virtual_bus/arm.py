@@ -190,7 +190,11 @@ class ArmPlant:
         error O(span³) (virtual_bus.mit_realtime). Two ABA calls, compiled where the holds are."""
         if self._native is not None:
             out = np.empty((2, self.n_joints))
-            if not self._native.predict(self._native_model, q, dq, tau, t, span, out):
+            try:
+                finite = self._native.predict(self._native_model, q, dq, tau, t, span, out)
+            except ValueError as err:  # sizes, dtype, contiguity, a non-finite t or span
+                raise PlantError(f"prediction at t={t:.6f} s + {span} s refused: {err}") from err
+            if not finite:
                 raise PlantError(f"predicted state non-finite at t={t:.6f} s + {span:.6f} s (tau={tau.tolist()})")
             return out[0], out[1]
         fd = self.model.forward_dynamics
