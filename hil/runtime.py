@@ -100,9 +100,10 @@ class ControlLoop:
         if len(lags) != len(self.buses) or not set(lags) <= {0, 1}:
             raise ValueError(f"command_lag: one 0 or 1 per bus ({len(self.buses)}), got {lags}")
         for bus, lag in zip(self.buses, lags):  # its replies are due a cycle later only if it knows
-            if getattr(bus, "commands_ahead", False) != bool(lag):
+            ahead = getattr(bus, "commands_ahead", False)
+            if ahead != bool(lag):
                 raise ValueError(f"command_lag {lag} on bus {getattr(bus, 'name', '?')}, whose commands_ahead is "
-                                 f"{getattr(bus, 'commands_ahead', False)}: the two must agree")
+                                 f"{ahead}: the two must agree")
         self._ahead = tuple(i for i, lag in enumerate(lags) if lag)  # sent before the compute
         self._after = tuple(i for i, lag in enumerate(lags) if not lag)  # sent after it
         self.collect_window = collect_window

@@ -170,9 +170,10 @@ class Device:
             self.group.handle(msg, time.monotonic())
 
 
-def open_pair(*, commands_ahead: bool = False) -> Iterator[tuple[MitBus, Device]]:
+def open_pair(*, commands_ahead: bool = False, host_bus_type: type[VirtualBus] = VirtualBus
+              ) -> Iterator[tuple[MitBus, Device]]:
     channel = f"mit-rt-{uuid.uuid4().hex}"
-    host_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = host_bus_type(channel=channel)
     dev_bus = can.Bus(interface="virtual", channel=channel)
     motors = [MitMotor("j1", 1, AK80_9, gear_ratio=4.0), MitMotor("j2", 2, AK80_9, gear_ratio=4.0)]
     host = MitBus(host_bus, motors, name="test", commands_ahead=commands_ahead)
@@ -188,6 +189,19 @@ def open_pair(*, commands_ahead: bool = False) -> Iterator[tuple[MitBus, Device]
         dev_bus.shutdown()
 
 
+class RefusingBus(VirtualBus):
+    """A virtual bus that refuses the next frame to one id, as an adapter with a full TX queue
+    refuses a send (ENOBUFS): the one condition here that needs real hardware to happen."""
+
+    refuse_id: int | None = None
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.arbitration_id == self.refuse_id:
+            self.refuse_id = None
+            raise can.CanOperationError("transmit buffer full")
+        super().send(msg, timeout)
+
+
 @pytest.fixture
 def pair() -> Iterator[tuple[MitBus, Device]]:
     yield from open_pair()
@@ -197,6 +211,12 @@ def pair() -> Iterator[tuple[MitBus, Device]]:
 def ahead_pair() -> Iterator[tuple[MitBus, Device]]:
     """The overlapped schedule's host: each cycle sends first, then collects."""
     yield from open_pair(commands_ahead=True)
+
+
+@pytest.fixture
+def refusing_ahead_pair() -> Iterator[tuple[MitBus, Device]]:
+    """ahead_pair, on a host bus that can refuse a send (RefusingBus)."""
+    yield from open_pair(commands_ahead=True, host_bus_type=RefusingBus)
 
 
 def feedback_torque(host: MitBus) -> np.ndarray:
@@ -350,46 +370,22 @@ def test_a_loop_refuses_a_command_lag_its_bus_does_not_follow() -> None:
                     sink=None, frames=None, n_joints=1, collect_timeout_s=1.0, lockstep=False, command_lag=(1,))
 
 
-class RefusingBus(VirtualBus):
-    """A virtual bus that refuses the next frame to one id, as an adapter with a full TX queue
-    refuses a send (ENOBUFS): the one condition here that needs real hardware to happen."""
-
-    refuse_id: int | None = None
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if msg.arbitration_id == self.refuse_id:
-            self.refuse_id = None
-            raise can.CanOperationError("transmit buffer full")
-        super().send(msg, timeout)
-
-
-def test_commands_ahead_an_unsent_command_makes_the_next_cycles_feedback_stale() -> None:
+def test_commands_ahead_an_unsent_command_makes_the_next_cycles_feedback_stale(
+        refusing_ahead_pair: tuple[MitBus, Device], monkeypatch: pytest.MonkeyPatch) -> None:
     """The command that could not go out was due to be answered at the next collect: that
     collect has nothing new from the motor, so it is missing there (not in the cycle of the
     failed send, whose feedback answers the commands before)."""
-    channel = f"mit-rt-{uuid.uuid4().hex}"
-    host_bus = RefusingBus(channel=channel)
-    dev_bus = can.Bus(interface="virtual", channel=channel)
-    motors = [MitMotor("j1", 1, AK80_9, gear_ratio=4.0), MitMotor("j2", 2, AK80_9, gear_ratio=4.0)]
-    host, dev = MitBus(host_bus, motors, name="test", commands_ahead=True), Device(dev_bus, motors)
-    try:
-        starter = threading.Thread(target=lambda: dev.answer(dev.take(2)))
-        starter.start()
-        host.start(WAIT)
-        starter.join(WAIT)
-        assert ahead_cycle(host, [1.0, 2.0]) == 0
-        dev.answer(dev.take(2))
-        host_bus.refuse_id = 2
-        assert ahead_cycle(host, [3.0, 4.0]) == 0  # the answers to [1, 2]; j2's [4] never left
-        assert host.counters.extra["tx_errors"] == 1
-        assert close_to(feedback_torque(host), [1.0, 2.0], host)
-        dev.answer(dev.take(1))  # j1's answer to [3]
-        assert ahead_cycle(host, [5.0, 6.0], SHORT) == 1  # j2 owes nothing, and has nothing new
-        assert host.missing_joints() == ("j2 (id 0x2)",)
-        dev.answer(dev.take(2))
-        assert ahead_cycle(host, [7.0, 8.0]) == 0
-        assert close_to(feedback_torque(host), [5.0, 6.0], host)
-        assert host.counters.extra["replies_written_off"] == 0 and host.counters.extra["late_replies"] == 0
-    finally:
-        host_bus.shutdown()
-        dev_bus.shutdown()
+    host, dev = refusing_ahead_pair
+    assert ahead_cycle(host, [1.0, 2.0]) == 0
+    dev.answer(dev.take(2))
+    monkeypatch.setattr(RefusingBus, "refuse_id", 2)  # the next frame to j2 (then the bus takes all again)
+    assert ahead_cycle(host, [3.0, 4.0]) == 0  # the answers to [1, 2]; j2's [4] never left
+    assert host.counters.extra["tx_errors"] == 1
+    assert close_to(feedback_torque(host), [1.0, 2.0], host)
+    dev.answer(dev.take(1))  # j1's answer to [3]
+    assert ahead_cycle(host, [5.0, 6.0], SHORT) == 1  # j2 owes nothing, and has nothing new
+    assert host.missing_joints() == ("j2 (id 0x2)",)
+    dev.answer(dev.take(2))
+    assert ahead_cycle(host, [7.0, 8.0]) == 0
+    assert close_to(feedback_torque(host), [5.0, 6.0], host)
+    assert host.counters.extra["replies_written_off"] == 0 and host.counters.extra["late_replies"] == 0
