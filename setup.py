@@ -1,11 +1,13 @@
-"""Build hook for the one compiled part: the plant's sub-step loops (virtual_bus/_arm_native.cpp).
+"""Build hook for the compiled parts of the plant: its sub-step loops (virtual_bus/_arm_native.cpp)
+and the emulated MIT motors' per-frame work (virtual_bus/_mit_native.cpp).
 
-Metadata and packages are in pyproject.toml. The extension is optional: on a machine without a
+Metadata and packages are in pyproject.toml. Both extensions are optional: on a machine without a
 C++17 compiler the build warns, skips it, and the plant runs its Python loops (same results to
-rounding, ~3x slower; virtual_bus/arm_native.py). It is compiled against Pinocchio's and
+rounding, ~3x slower; virtual_bus/arm_native.py; the MIT motors: the same bytes, in Python). The
+first is compiled against Pinocchio's and
 Eigen's headers from the build requirements (pin, cmeel-eigen: cmeel wheels put them under
 site-packages/cmeel.prefix/include) and links against no Pinocchio library.
-``HIL_BUILD_NATIVE=0`` builds without it (a robot's computer runs no emulated plant: it saves
+``HIL_BUILD_NATIVE=0`` builds without them (a robot's computer runs no emulated plant: it saves
 the compile's minute and ~3 GB of RAM).
 """
 from __future__ import annotations
@@ -40,9 +42,15 @@ if wanted and not includes:
 extensions = [
     Extension(
         "virtual_bus._arm_native", ["virtual_bus/_arm_native.cpp"], include_dirs=includes,
+        depends=["virtual_bus/_mit_server.hpp", "virtual_bus/_mit_motors.hpp"],
         define_macros=PINOCCHIO_DEFINES, extra_compile_args=["-std=c++17", "-O3", "-g0"], language="c++",
         optional=True,
     )
 ] if includes else []
+if wanted:  # the emulated MIT motors' per-frame work: no headers but Python's, a second to build
+    extensions.append(Extension(
+        "virtual_bus._mit_native", ["virtual_bus/_mit_native.cpp"], depends=["virtual_bus/_mit_motors.hpp"],
+        extra_compile_args=["-std=c++17", "-O2", "-g0"], language="c++", optional=True,
+    ))
 
 setup(ext_modules=extensions)

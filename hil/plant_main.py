@@ -95,6 +95,9 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
                 "brake_latency_s": {cfg.joint_names[i]: lat for i, lat, _ in reversed(emulator.brake_log)},
                 "brake_log": [[cfg.joint_names[i], lat, t] for i, lat, t in emulator.brake_log],
                 "q": plant.q.tolist(), "dq": plant.dq.tolist(),
+                # MIT: commands answered the compiled way (virtual_bus/_mit_native.cpp, mit_server.py)
+                "mit_compiled_commands": sum(getattr(getattr(eb.group, "counters", None), "compiled", 0)
+                                             for eb in emulated),
             }, indent=2))
         return 0
     finally:

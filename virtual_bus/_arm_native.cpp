@@ -33,6 +33,7 @@
 #include <memory>
 #include <sstream>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include <pinocchio/multibody.hpp>
@@ -103,6 +104,18 @@ struct Plant {
     a4 = accel(qs, vs, u1);
     q += h * v + h2_6 * (a1 + a2 + a3);
     v += h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
+  }
+
+  // The arm `span` after (q, v) on τ held from t0: accelerations at both ends (the far one at the
+  // Taylor-predicted state) taken to vary linearly, numpy's order of operations (predict()).
+  void predict(double t0, double span, const double* tau, Map q_out, Map v_out) {
+    stage_inputs(tau, t0, 2.0 * span, 1);  // τ − D at t0, t0 + span (and t0 + 2·span)
+    a1 = accel(q, v, row(0));
+    qs = q + span * (v + (0.5 * span) * a1);
+    vs = v + span * a1;
+    a2 = accel(qs, vs, row(1));
+    q_out = q + span * (v + (span / 6.0) * (2.0 * a1 + a2));
+    v_out = v + (0.5 * span) * (a1 + a2);
   }
 
   void rk4(Py_ssize_t n_sub, double h) {
@@ -341,16 +354,16 @@ PyObject* py_predict(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   Plant& p = *call.plant;
   p.q = ConstMap(call.q.data(), p.n);
   p.v = ConstMap(call.v.data(), p.n);
-  p.stage_inputs(call.tau.data(), t0, 2.0 * span, 1);  // τ − D at t0, t0 + span (and t0 + 2·span)
-  p.a1 = p.accel(p.q, p.v, p.row(0));
-  p.qs = p.q + span * (p.v + (0.5 * span) * p.a1);
-  p.vs = p.v + span * p.a1;
-  p.a2 = p.accel(p.qs, p.vs, p.row(1));
   Map out(call.out.data(), 2 * p.n);
-  out.head(p.n) = p.q + span * (p.v + (span / 6.0) * (2.0 * p.a1 + p.a2));
-  out.tail(p.n) = p.v + (0.5 * span) * (p.a1 + p.a2);
+  p.predict(t0, span, call.tau.data(), Map(call.out.data(), p.n), Map(call.out.data() + p.n, p.n));
   return PyBool_FromLong(out.allFinite() ? 1 : 0);
 }
+
+}  // namespace
+
+#include "_mit_server.hpp"
+
+namespace {
 
 // C++ exceptions (Pinocchio's argument checks, allocation) become ValueError / MemoryError.
 template <PyObject* (*F)(PyObject*, PyObject* const*, Py_ssize_t)>
@@ -381,6 +394,11 @@ PyMethodDef kMethods[] = {
                "ab4(model, q, v, tau, t0, h, n_sub, out) -> finite: RK4 for three sub-steps, then Adams-Bashforth 4"),
     HIL_METHOD("predict", py_predict,
                "predict(model, q, v, tau, t0, span, out) -> finite: the arm span later, accelerations linear"),
+    HIL_METHOD("mit_server", py_mit_server,
+               "mit_server(model, consts, state, fd, rx, substep_s, predict_max_s, catch_up_s, catch_up_max_s, trace) -> "
+               "capsule: the realtime MIT plant's compiled serving loop (see _mit_server.hpp)"),
+    HIL_METHOD("mit_serve", py_mit_serve,
+               "mit_serve(server, io) -> reason: serve plain commands and catch-ups until Python's turn"),
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "_arm_native",
@@ -389,4 +407,23 @@ PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "_arm_native",
 
 }  // namespace
 
-PyMODINIT_FUNC PyInit__arm_native() { return PyModule_Create(&kModule); }
+PyMODINIT_FUNC PyInit__arm_native() {
+  PyObject* module = PyModule_Create(&kModule);
+  if (module == nullptr) return nullptr;
+  const std::pair<const char*, long> constants[] = {
+      {"IO_T0", IO_T0}, {"IO_RETURN_BY", IO_RETURN_BY}, {"IO_DRIVES_DUE", IO_DRIVES_DUE},
+      {"IO_STOP_AT_T", IO_STOP_AT_T}, {"IO_CATCH_UP_AT", IO_CATCH_UP_AT}, {"IO_SEQ", IO_SEQ},
+      {"IO_PLANT_T", IO_PLANT_T}, {"IO_DROPS", IO_DROPS}, {"IO_FRAMES", IO_FRAMES}, {"IO_FRAMES_TX", IO_FRAMES_TX},
+      {"IO_TX_ERRORS", IO_TX_ERRORS}, {"IO_ROUNDS", IO_ROUNDS}, {"IO_LAST_RX", IO_LAST_RX},
+      {"IO_LENGTH", IO_LENGTH}, {"IO_CATCH_UPS", IO_CATCH_UPS}, {"IO_TRACED", IO_TRACED},
+      {"TRACE_FRAME", TRACE_FRAME}, {"TRACE_CATCH_UP", TRACE_CATCH_UP}, {"TRACE_FLUSH", TRACE_FLUSH},
+      {"IO_SIZE", IO_SIZE}, {"SERVE_TIMER", SERVE_TIMER}, {"SERVE_DATAGRAM", SERVE_DATAGRAM},
+      {"SERVE_NONFINITE", SERVE_NONFINITE}, {"MIT_NC", mit::NC}, {"MIT_NF", mit::NF}};
+  for (const auto& [name, value] : constants) {
+    if (PyModule_AddIntConstant(module, name, value) != 0) {
+      Py_DECREF(module);
+      return nullptr;
+    }
+  }
+  return module;
+}

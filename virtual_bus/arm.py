@@ -11,6 +11,7 @@ are built (virtual_bus.arm_native) the sub-steps run there, on the same stage in
 from __future__ import annotations
 
 import math
+from types import ModuleType
 from collections.abc import Callable, Sequence
 from functools import lru_cache
 from itertools import cycle, islice
@@ -147,6 +148,11 @@ class ArmPlant:
     def backend(self) -> str:
         """"native" (compiled sub-step loops) or "python"."""
         return "python" if self._native is None else "native"
+
+    def native_loops(self) -> tuple[ModuleType | None, object | None]:
+        """(the compiled module, its handle on this arm's model), or (None, None) on the Python
+        loops: for compiled code that integrates this arm itself (virtual_bus/mit_server.py)."""
+        return self._native, self._native_model
 
     @property
     def disturbance(self) -> Disturbance | None:

@@ -148,7 +148,26 @@ class HubBus(can.BusABC):
         if msg.is_error_frame:
             raise can.CanOperationError(f"{self.channel}: error frames are made by the bus, "
                                         "not sent (use the hub's fault injection)")
-        frame = self._tx_frames[wire.pack_into(self._tx, msg)]
+        self._send_datagram(self._tx_frames[wire.pack_into(self._tx, msg)], timeout)
+
+    def send_raw(self, frame: bytes | bytearray | memoryview, timeout: float | None = None) -> None:
+        """Queue one frame already in SocketCAN layout (a 16-byte can_frame or a 72-byte
+        canfd_frame): the emulated motors' compiled replies (virtual_bus/_mit_native.cpp) skip
+        building a can.Message. The hub checks the frame as it checks every frame.
+
+        :raises can.CanOperationError: bus shut down, a size that is neither, FD on a classic bus.
+        :raises HubTimeoutError, HubConnectionLost: as :meth:`send`.
+        """
+        if self._closed:
+            raise can.CanOperationError(f"{self.channel}: send on a bus that is shut down")
+        size = len(frame)
+        if size != wire.CAN_MTU and not (size == wire.CANFD_MTU and self._fd):
+            raise can.CanOperationError(f"{self.channel}: a {size}-byte datagram is not a frame of this bus "
+                                        f"({wire.CAN_MTU}{f' or {wire.CANFD_MTU}' if self._fd else ''} bytes)")
+        self._send_datagram(frame, timeout)
+
+    def _send_datagram(self, frame: bytes | bytearray | memoryview, timeout: float | None) -> None:
+        """One datagram to the hub, waiting up to `timeout` while its socket buffer is full."""
         deadline = None  # computed only if the first try finds the socket full
         while True:
             try:
@@ -192,16 +211,42 @@ class HubBus(can.BusABC):
                 continue
             except OSError as err:
                 raise self._lost(err) from err
-            if n == _RX_CAN_SIZE or n == _RX_CANFD_SIZE:
-                msg = self._message(buf, n)
-                if msg.is_error_frame or self._filters is None or self._matches_filters(msg):
-                    return msg, True
-            elif n == 0:
+            if n == 0:
                 raise self._lost(None)
-            else:
-                self._control(self._rx_view[:n])
+            msg = self.take_datagram(n)
+            if msg is not None:
+                return msg, True
             if timeout is not None and deadline is not None and time.monotonic() >= deadline:
                 return None, True
+
+    def take_datagram(self, n: int) -> can.Message | None:
+        """The datagram of `n` bytes in the receive buffer, as recv returns it: a frame (seq and
+        drops counted), or None for a control message (handled) or a frame the filters drop."""
+        if n == _RX_CAN_SIZE or n == _RX_CANFD_SIZE:
+            msg = self._message(self._rx, n)
+            if msg.is_error_frame or self._filters is None or self._matches_filters(msg):
+                return msg
+            return None
+        self._control(self._rx_view[:n])
+        return None
+
+    def raw_receiver(self) -> tuple[int, bytearray] | None:
+        """(socket, receive buffer) for a compiled server that reads this bus's datagrams itself
+        (virtual_bus/_mit_server.hpp) and hands the ones it does not take to take_datagram; None
+        while filters are set (they are applied here) or when shut down."""
+        if self._closed or self._filters is not None:
+            return None
+        return self._sock.fileno(), self._rx
+
+    @property
+    def rx_seq(self) -> int:
+        """The hub's sequence number of the last datagram received (gaps count as hub_drops)."""
+        return self._seq
+
+    def note_received(self, seq: int, drops: int) -> None:
+        """What a compiled server (raw_receiver) received: the last sequence number and the gaps."""
+        self._seq = seq & 0xFFFFFFFF
+        self.hub_drops += drops
 
     def _message(self, buf: bytearray, n: int) -> can.Message:
         can_id, length, flags, _res, last = _HDR(buf, 0)

@@ -36,6 +36,7 @@ from virtual_bus.emulator_types import (
     uses_sync,
 )
 from virtual_bus.errors import VirtualBusError
+from virtual_bus.mit_server import CompiledMitServer
 
 # MIT_PREDICT_MAX_S is read from this module's namespace at each frame, so setting
 # virtual_bus.emulator.MIT_PREDICT_MAX_S changes it (tests/test_mit_realtime_emulator.py)
@@ -109,6 +110,8 @@ class Emulator(RunLoop):
         self._mit_pred: tuple[float, np.ndarray, np.ndarray] = (0.0, plant.q, plant.dq)
         #: wall clock of the next catch-up with no frames (MIT_CATCH_UP_S after the last frame)
         self._mit_catch_up_at = 0.0
+        #: device time the drives' timers (watchdogs, heartbeats) are next due (_next_poll)
+        self._drives_due = 0.0
         #: SYNC buses (by position in self.buses) answered since the last integration, and the
         #: wall clock of the first of those SYNCs (the cycle boundary)
         self._answered: set[int] = set()
@@ -363,6 +366,19 @@ class Emulator(RunLoop):
         self._mit_spans.clear()
         self._publish_state()
 
+    def _next_event_t(self) -> float:
+        """Plant time of the next scheduled drive fault or disturbance step (inf: none): what
+        makes a frame wait for the exact integration (mit_realtime.event_within)."""
+        t = self._faults[0].at_s if self._faults else math.inf
+        step = getattr(self.plant.disturbance, "step_time_s", None)
+        if step is not None and step > self.plant.t:
+            t = min(t, step)
+        return t
+
+    def _compiled_server(self) -> CompiledMitServer | None:
+        """The realtime MIT plant's compiled serving loop, where it applies (virtual_bus/mit_server.py)."""
+        return CompiledMitServer.build(self, self.period_s, CATCH_UP_AB4_PERIODS, MIT_PREDICT_MAX_S)
+
     def _predicted(self, t: float, q: np.ndarray, dq: np.ndarray, span: float,
                    tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The arm `span` after state (t, q, dq) on `tau`, the braked joints held: every answer's
@@ -371,8 +387,12 @@ class Emulator(RunLoop):
 
     def _next_poll(self, dev: float) -> float:
         """When the drives' timers are next due (device time); realtime MIT: also when the arm
-        should next catch up with the wall clock."""
-        due = min(b.group.poll(dev) for b in self.buses)
+        should next catch up with the wall clock. The drives run their timers only when they
+        are due (a command moves a watchdog's due later, never earlier, so the due kept is
+        never late), not at every catch-up."""
+        if dev >= self._drives_due:
+            self._drives_due = min(b.group.poll(dev) for b in self.buses)
+        due = self._drives_due
         return min(due, max(self._mit_catch_up_at, dev)) if self._mit_realtime else due
 
     def _idle(self, now: float) -> None:

@@ -18,6 +18,9 @@ import can
 from virtual_bus.bus import HubBus
 from virtual_bus.emulator_types import EmulatedBus, EmulatorError, EmulatorStats
 
+if TYPE_CHECKING:
+    from virtual_bus.mit_server import CompiledMitServer
+
 #: frames already waiting that are handled before the drives' timers run. When the emulator
 #: itself was stalled (a host stall freezes it with the controller and the hub), the commands
 #: that arrived meanwhile must count before a watchdog judges the silence: a real drive would
@@ -34,12 +37,14 @@ class RunLoop:
     buses: list[EmulatedBus]
     stats: EmulatorStats
     _stop: threading.Event
+    _drives_due: float  # when the drives' own timers are next due (set by _next_poll)
 
     if TYPE_CHECKING:  # the Emulator's, which this mixin drives
         def device_time(self, wall: float) -> float: ...
         def handle(self, eb: EmulatedBus, msg: can.Message, now: float) -> None: ...
         def _next_poll(self, dev: float) -> float: ...
         def _idle(self, now: float) -> None: ...
+        def _compiled_server(self) -> CompiledMitServer | None: ...
 
     def run(self) -> EmulatorStats:
         """Serve frames until stop(); one bus is read directly, several by select() on their
@@ -50,7 +55,16 @@ class RunLoop:
         if len(self.buses) == 1:
             eb = self.buses[0]
             pending = self._pending_on(self.buses)
+            server = self._compiled_server()
             while not self._stop.is_set():
+                if server is not None and server.ready():  # the steady state, compiled
+                    try:
+                        msg = server.serve()
+                    except can.CanError as err:
+                        raise EmulatorError(f"bus {eb.bus.channel_info}: {err}") from err
+                    # what it left, then the timers it returned for (due now: judged afresh)
+                    next_poll = self._served(eb, msg, time.monotonic(), 0.0, pending)
+                    continue
                 timeout = max(0.0, min(0.05, next_poll - self.device_time(time.monotonic()))) if next_poll else 0.05
                 try:
                     msg = eb.bus.recv(timeout)
@@ -114,14 +128,14 @@ class RunLoop:
 
     def _served(self, eb: EmulatedBus, msg: can.Message | None, now: float, next_poll: float,
                 pending: Pending) -> float:
-        """Handle one frame (or none: a timeout), then run the drives' timers when due, after
-        the frames already waiting (:data:`PENDING_BEFORE_TIMERS`); returns when the timers are
-        next due (device time)."""
+        """Handle one frame (or none: a timeout), then run the timers when due: the drives'
+        after the frames already waiting (:data:`PENDING_BEFORE_TIMERS`), the realtime MIT
+        arm's catch-up at once; returns when the timers are next due (device time)."""
         if msg is not None:
             self.handle(eb, msg, now)
         dev = self.device_time(now)
         if dev >= next_poll:
-            for _ in range(PENDING_BEFORE_TIMERS):
+            for _ in range(PENDING_BEFORE_TIMERS if dev >= self._drives_due else 0):
                 waiting = pending()
                 if waiting is None:
                     break

@@ -5,8 +5,9 @@ that build it (hil/plant_main.py) share them without importing each other.
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import can
 
@@ -64,6 +65,20 @@ class SilenceableBus:
             return
         self._bus.send(msg, timeout)
 
+    @property
+    def send_raw(self) -> Callable[[bytes | bytearray | memoryview], None] | None:
+        """The wrapped bus's send_raw (HubBus), with silenced nodes swallowed; None without one."""
+        send = getattr(self._bus, "send_raw", None)
+        if send is None:
+            return None
+
+        def send_raw(frame: bytes | bytearray | memoryview, timeout: float | None = None) -> None:
+            if self.silenced and _raw_sender_node(frame) in self.silenced:
+                return
+            send(frame, timeout)
+
+        return send_raw
+
     def __getattr__(self, name: str) -> Any:
         return getattr(self._bus, name)
 
@@ -74,6 +89,14 @@ def _sender_node(msg: can.Message) -> int:
         return msg.arbitration_id & 0x7F
     return msg.data[0] & 0x0F if msg.data else -1
 
+
+
+def _raw_sender_node(frame: bytes | bytearray | memoryview) -> int:
+    """_sender_node of a frame in SocketCAN layout (can_id in host order, data from byte 8)."""
+    can_id = int.from_bytes(frame[0:4], sys.byteorder) & 0x1FFFFFFF
+    if can_id >= 0x080:
+        return can_id & 0x7F
+    return frame[8] & 0x0F if frame[4] else -1
 
 
 def uses_sync(eb: EmulatedBus) -> bool:

@@ -16,14 +16,22 @@ when the time it returned has come. ``lockstep=True``: the plant advances one pe
 ``handle`` reports a completed command round, and the wall-clock watchdog is off (sim time
 does not pass without commands, and a slow host must not change a deterministic run).
 
+The motors' state is one array (STATE_COLUMNS, a row per motor). A plain command to a motor in
+motor mode takes the compiled way where it is built (virtual_bus/_mit_native.cpp: decode, apply,
+answer in one call, the reply written as a SocketCAN frame for ``send_raw``); the torques and
+``set_state`` are compiled there too. Everything else takes the Python way, on the same rows.
+Both give the same bytes and the same state (tests/test_mit_native.py).
+
 Thread-safe (one lock), so tests may pump ``handle`` in a thread and call ``set_state`` from
 another.
 """
 from __future__ import annotations
 
 import math
+import os
 import threading
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Sequence
 
 import can
@@ -44,11 +52,16 @@ from drivers.mit.codec import (
 from drivers.mit.models import MitMotor
 from virtual_bus.errors import VirtualBusError
 
+try:
+    from virtual_bus import _mit_native
+except ImportError:  # not built (no compiler when the package was installed): the Python way
+    _mit_native = None
+
 __all__ = ["MitDeviceGroup", "MitDeviceCounters", "DEFAULT_WATCHDOG_S"]
 
 #: Katz CAN_TIMEOUT default: 1000 commutation cycles x 25 µs [DERIVED, FIELD_NOTES §1b].
 DEFAULT_WATCHDOG_S = 0.025
-_ZERO = MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
+_ROUND_COMPLETE = 0x10000  # _mit_native.command's flag: the frame completed a command round
 
 
 @dataclass(slots=True)
@@ -64,19 +77,24 @@ class MitDeviceCounters:
     watchdog_trips: int = 0
     rounds: int = 0
     tx_errors: int = 0
+    compiled: int = 0  # commands decoded, applied and answered the compiled way
 
 
-@dataclass(slots=True)
-class _Motor:
-    motor_mode: bool = False
-    cmd: MitCommand = _ZERO
-    last_cmd: float = 0.0
-    tripped: bool = False
-    fault: int = 0
-    zero_offset: float = 0.0  # motor-side position that reads as 0 after SET_ZERO
-    p_raw: float = 0.0  # motor-side position from set_state
-    v: float = 0.0
-    in_round: bool = False  # got a command since the last completed round
+#: Per motor, the group's state (one row of MitDeviceGroup's state array; the compiled per-frame
+#: path, virtual_bus/_mit_native.cpp, reads and writes the same rows): motor mode, fault code,
+#: watchdog tripped, commanded since the last completed round (flags as 0.0 / 1.0), the command
+#: applied (motor side), the device time of the last command or motor-mode entry (0: neither),
+#: the motor-side position that reads as 0 after SET_ZERO, and the motor-side state of the last
+#: ``set_state``.
+STATE_COLUMNS = ("motor_mode", "fault", "tripped", "in_round", "p_des", "v_des", "kp", "kd", "t_ff",
+                 "last_cmd", "zero_offset", "p_raw", "v")
+MODE, FAULT, TRIPPED, IN_ROUND, P_DES, V_DES, KP, KD, T_FF, LAST_CMD, ZERO, P_RAW, V = range(len(STATE_COLUMNS))
+_CMD = slice(P_DES, T_FF + 1)
+#: Per motor, what the compiled path needs of its configuration (read-only)
+CONST_COLUMNS = ("motor_id", "master_id", "direction", "gear_ratio", "p_lo", "p_hi", "v_lo", "v_hi", "t_lo", "t_hi",
+                 "kp_lo", "kp_hi", "kd_lo", "kd_hi", "reply_length", "flavour", "temp_byte_6", "temp_byte_7")
+if _mit_native is not None and (_mit_native.NC, _mit_native.NF) != (len(CONST_COLUMNS), len(STATE_COLUMNS)):
+    _mit_native = None  # built from another version of these columns: the Python way until rebuilt
 
 
 class MitDeviceGroup:
@@ -87,6 +105,9 @@ class MitDeviceGroup:
     :param lockstep: see module doc (watchdog off).
     :param reply_flavour: layout of reply bytes 0/6/7.
     :param temperature_c: temperature reported in 8-byte replies.
+    :param native: plain commands through the compiled module (virtual_bus/_mit_native.cpp):
+        None = where it is built and ``HIL_PLANT_NATIVE`` is not 0, True = required, False = never.
+        It needs a bus with ``send_raw`` (HubBus); on any other bus the Python way answers.
     """
 
     def __init__(
@@ -99,6 +120,7 @@ class MitDeviceGroup:
         lockstep: bool = False,
         reply_flavour: ReplyFlavour = ReplyFlavour.CUBEMARS,
         temperature_c: float = 25.0,
+        native: bool | None = None,
     ) -> None:
         if not motors:
             raise VirtualBusError("MitDeviceGroup: no motors")
@@ -122,15 +144,52 @@ class MitDeviceGroup:
         self.temperature_c = temperature_c
         self.counters = MitDeviceCounters()
         self._bus = bus
-        self._state = [_Motor() for _ in self.motors]
+        #: the motors' state, one row each (STATE_COLUMNS): what both ways through a frame share
+        self._m = np.zeros((len(self.motors), len(STATE_COLUMNS)))
+        self._rows = list(self._m)  # row views, for the Python way
         # Precomputed codec tables (bit-identical to the codec's functions): command decode by
         # lookup, reply velocity/torque encode by threshold table (drivers.mit.codec.FieldCodec).
         self._codecs = [prepare(m.ranges) for m in self.motors]
         for rc in self._codecs:
             rc.v.with_thresholds()
             rc.t.with_thresholds()
+        self._native = self._compiled(native, bus)
+        self._consts = self._constants()
+        self._send_raw = getattr(bus, "send_raw", None)
+        self._reply_frame = bytearray(72)  # the compiled way's reply (SocketCAN layout)
+        self._reply_views = {16: memoryview(self._reply_frame)[:16], 72: memoryview(self._reply_frame)}
         self._lock = threading.RLock()
         self._closed = False
+
+    def _compiled(self, native: bool | None, bus: can.BusABC) -> ModuleType | None:
+        """The compiled per-frame module this group uses (module doc), or None: the Python way."""
+        if native is False:
+            return None
+        if native and _mit_native is None:
+            raise VirtualBusError("MitDeviceGroup(native=True): virtual_bus._mit_native is not built "
+                                  "(install a C++17 compiler and reinstall: uv sync --reinstall-package hil)")
+        if not math.isfinite(self.temperature_c):
+            if native:
+                raise VirtualBusError(f"MitDeviceGroup(native=True): temperature_c {self.temperature_c!r} is not finite")
+            return None  # the Python way raises MitEncodeError at the first 8-byte reply, naming it
+        if native is None and os.environ.get("HIL_PLANT_NATIVE", "1").strip() == "0":
+            return None
+        return _mit_native
+
+    def _constants(self) -> np.ndarray:
+        """CONST_COLUMNS of every motor, for the compiled way."""
+        damiao = self.reply_flavour is ReplyFlavour.DAMIAO
+        rows = []
+        for m in self.motors:
+            r = m.ranges
+            b6 = b7 = 0  # the temperature bytes of an 8-byte reply, as the codec writes them
+            if self._native is not None and self.reply_length == 8:
+                b6, b7 = encode_reply(m.motor_id, 0.0, 0.0, 0.0, r, temperature=self.temperature_c, error=0, length=8,
+                                      flavour=self.reply_flavour, temperature_driver=self.temperature_c)[6:8]
+            rows.append([m.motor_id, m.master_id, m.direction, m.gear_ratio, r.p_min, r.p_max, r.v_min, r.v_max,
+                         r.t_min, r.t_max, r.kp_min, r.kp_max, r.kd_min, r.kd_max, self.reply_length, int(damiao),
+                         b6, b7])
+        return np.ascontiguousarray(rows, dtype=float)
 
     # ------------------------------------------------------------------ emulator interface
 
@@ -157,72 +216,88 @@ class MitDeviceGroup:
                 return False
             c = self.counters
             c.frames_rx += 1
-            s = self._state[i]
             data = msg.data
+            if self._native is not None and self._send_raw is not None:
+                done = self._native.command(self._consts, self._m, i, data, now, msg.is_fd, self._reply_frame)
+                if done:  # a plain command in motor mode, applied and answered (module doc)
+                    c.commands += 1
+                    c.compiled += 1
+                    try:
+                        self._send_raw(self._reply_views[done & 0xFF])
+                    except can.CanError:
+                        c.tx_errors += 1
+                    else:
+                        c.frames_tx += 1
+                    if done & _ROUND_COMPLETE:
+                        c.rounds += 1
+                        return True
+                    return False
+            s = self._rows[i]
             try:
                 kind = classify(data, can_id=msg.arbitration_id)
             except ProtocolDecodeError:
                 c.malformed += 1
                 return False
             if kind is None:  # decode_command, by table
-                p, v, kp, kd, t = unpack_command_uints(data)
-                rc = self._codecs[i]
-                cmd: MitCommand | None = MitCommand(rc.p.decode_table[p], rc.v.decode_table[v], rc.kp.decode_table[kp],
-                                                    rc.kd.decode_table[kd], rc.t.decode_table[t])
-            else:
-                cmd = None
-            if cmd is None:
-                c.specials += 1
-                self._special(s, kind, now)
-            else:
                 c.commands += 1
-                if s.motor_mode:
-                    s.cmd, s.last_cmd, s.tripped, s.in_round = cmd, now, False, True
+                if s[MODE]:
+                    p, v, kp, kd, t = unpack_command_uints(data)
+                    rc = self._codecs[i]
+                    s[_CMD] = (rc.p.decode_table[p], rc.v.decode_table[v], rc.kp.decode_table[kp],
+                               rc.kd.decode_table[kd], rc.t.decode_table[t])
+                    s[LAST_CMD], s[TRIPPED], s[IN_ROUND] = now, 0.0, 1.0
                 else:
                     c.commands_outside_motor_mode += 1
+            else:
+                c.specials += 1
+                self._special(s, kind, now)
             self._reply(i, msg.is_fd)
-            return cmd is not None and self._round_complete()
+            return kind is None and self._round_complete()
 
-    def _special(self, s: _Motor, kind: MitSpecial | None, now: float) -> None:
+    def _special(self, s: np.ndarray, kind: MitSpecial | None, now: float) -> None:
         if kind is MitSpecial.ENTER_MOTOR_MODE:
-            if not s.motor_mode:
-                s.cmd, s.in_round = _ZERO, False
-            s.motor_mode, s.last_cmd, s.tripped = True, now, False
+            if not s[MODE]:
+                s[_CMD], s[IN_ROUND] = 0.0, 0.0
+            s[MODE], s[LAST_CMD], s[TRIPPED] = 1.0, now, 0.0
         elif kind is MitSpecial.EXIT_MOTOR_MODE:
-            s.motor_mode, s.cmd, s.in_round, s.tripped = False, _ZERO, False, False
+            s[MODE], s[IN_ROUND], s[TRIPPED] = 0.0, 0.0, 0.0
+            s[_CMD] = 0.0
         elif kind is MitSpecial.SET_ZERO:
-            s.zero_offset = s.p_raw
+            s[ZERO] = s[P_RAW]
         elif kind is MitSpecial.CLEAR_ERROR:
-            s.fault = 0
+            s[FAULT] = 0.0
 
     def _round_complete(self) -> bool:
-        active = [s for s in self._state if s.motor_mode]
-        if not active or not all(s.in_round for s in active):
+        m = self._m
+        active = m[:, MODE] != 0.0
+        if not active.any() or not m[active, IN_ROUND].all():
             return False
-        for s in self._state:
-            s.in_round = False
+        m[:, IN_ROUND] = 0.0
         self.counters.rounds += 1
         return True
 
     def _motor_torque(self, i: int) -> float:
         """Firmware law at the motor, with the current state, clamped to the T range."""
-        m, s = self.motors[i], self._state[i]
-        if not s.motor_mode or s.fault:
+        s = self._rows[i]
+        if not s[MODE] or s[FAULT]:
             return 0.0
-        cmd = s.cmd
-        t = cmd.kp * (cmd.p_des - (s.p_raw - s.zero_offset)) + cmd.kd * (cmd.v_des - s.v) + cmd.t_ff
+        p_raw, zero, v, p_des, v_des, kp, kd, t_ff = (float(s[P_RAW]), float(s[ZERO]), float(s[V]), float(s[P_DES]),
+                                                      float(s[V_DES]), float(s[KP]), float(s[KD]), float(s[T_FF]))
+        t = kp * (p_des - (p_raw - zero)) + kd * (v_des - v) + t_ff
         if not math.isfinite(t):
             return 0.0
-        return min(max(t, m.ranges.t_min), m.ranges.t_max)
+        r = self.motors[i].ranges
+        return min(max(t, r.t_min), r.t_max)
 
     def _reply(self, i: int, fd: bool) -> None:
-        m, s = self.motors[i], self._state[i]
+        m, s = self.motors[i], self._rows[i]
+        fault = int(s[FAULT])
         if self.reply_flavour is ReplyFlavour.DAMIAO:
-            error = s.fault if s.fault else int(s.motor_mode)
+            error = fault if fault else int(s[MODE])
         else:
-            error = s.fault
+            error = fault
         data = encode_reply(
-            m.motor_id, s.p_raw - s.zero_offset, s.v, self._motor_torque(i), m.ranges,
+            m.motor_id, float(s[P_RAW] - s[ZERO]), float(s[V]), self._motor_torque(i), m.ranges,
             temperature=self.temperature_c, error=error, length=self.reply_length,
             flavour=self.reply_flavour, temperature_driver=self.temperature_c,
         )
@@ -237,13 +312,15 @@ class MitDeviceGroup:
     def enabled(self) -> np.ndarray:
         """Per joint: in motor mode and not faulted (torque on, brake released)?"""
         with self._lock:
-            return np.array([bool(s.motor_mode and not s.fault) for s in self._state])
+            return (self._m[:, MODE] != 0.0) & (self._m[:, FAULT] == 0.0)
 
     def last_commands(self) -> np.ndarray:
         """Per joint: device time of its last command or motor-mode entry (NaN before either):
         what its command watchdog counts from."""
         with self._lock:
-            return np.array([s.last_cmd or math.nan for s in self._state])
+            last = self._m[:, LAST_CMD].copy()
+            last[last == 0.0] = math.nan
+            return last
 
     def node_ids(self) -> tuple[int, ...]:
         return tuple(m.motor_id for m in self.motors)
@@ -251,6 +328,10 @@ class MitDeviceGroup:
     def torques(self) -> np.ndarray:
         """Joint-side torques (N·m) the motors apply now, in joint order."""
         with self._lock:
+            if self._native is not None:
+                out = np.empty(len(self.motors))
+                self._native.torques(self._consts, self._m, out)
+                return out
             return np.array([m.joint_torque(self._motor_torque(i)) for i, m in enumerate(self.motors)])
 
     def set_state(self, q: Sequence[float] | np.ndarray, dq: Sequence[float] | np.ndarray) -> None:
@@ -258,9 +339,13 @@ class MitDeviceGroup:
         if len(q) != len(self.motors) or len(dq) != len(self.motors):
             raise VirtualBusError(f"MitDeviceGroup.set_state: need {len(self.motors)} values, got {len(q)}, {len(dq)}")
         with self._lock:
+            if self._native is not None:
+                self._native.publish(self._consts, self._m, _vector(q), _vector(dq))
+                return
             for i, m in enumerate(self.motors):
-                self._state[i].p_raw = m.motor_position(float(q[i]))
-                self._state[i].v = m.motor_velocity(float(dq[i]))
+                s = self._rows[i]
+                s[P_RAW] = m.motor_position(float(q[i]))
+                s[V] = m.motor_velocity(float(dq[i]))
 
     def poll(self, now: float) -> float:
         """Run the watchdog at time ``now``; returns when to poll next."""
@@ -269,12 +354,12 @@ class MitDeviceGroup:
             return now + idle
         next_due = math.inf
         with self._lock:
-            for s in self._state:
-                if not s.motor_mode or s.tripped:
+            for s in self._rows:
+                if not s[MODE] or s[TRIPPED]:
                     continue
-                due = s.last_cmd + self.watchdog_s
+                due = float(s[LAST_CMD]) + self.watchdog_s
                 if now >= due:
-                    s.cmd, s.tripped = _ZERO, True  # Katz: commands zeroed, stays in motor mode
+                    s[_CMD], s[TRIPPED] = 0.0, 1.0  # Katz: commands zeroed, stays in motor mode
                     self.counters.watchdog_trips += 1
                 else:
                     next_due = min(next_due, due)
@@ -288,29 +373,49 @@ class MitDeviceGroup:
         if not (isinstance(code, int) and 0 <= code <= limit):
             raise VirtualBusError(f"MitDeviceGroup.inject_fault({joint!r}): code must be 0..{limit}, got {code!r}")
         with self._lock:
-            self._state[i].fault = code
+            self._m[i, FAULT] = code
 
     def close(self) -> None:
         """Stop answering; torque off. The bus belongs to the caller and stays open."""
         with self._lock:
             self._closed = True
-            for s in self._state:
-                s.motor_mode, s.cmd = False, _ZERO
+            self._m[:, MODE] = 0.0
+            self._m[:, _CMD] = 0.0
 
     # ------------------------------------------------------------------ inspection
 
     @property
     def motor_mode(self) -> tuple[bool, ...]:
-        return tuple(s.motor_mode for s in self._state)
+        return tuple(bool(x) for x in self._m[:, MODE])
 
     @property
     def watchdog_tripped(self) -> tuple[bool, ...]:
-        return tuple(s.tripped for s in self._state)
+        return tuple(bool(x) for x in self._m[:, TRIPPED])
+
+    def compiled_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(constants, state): the arrays the compiled code reads and writes (module doc)."""
+        return self._consts, self._m
+
+    def count_compiled(self, commands: int, sent: int, tx_errors: int, rounds: int) -> None:
+        """Counters of commands a compiled server answered itself (virtual_bus/mit_server.py)."""
+        with self._lock:
+            c = self.counters
+            c.frames_rx += commands
+            c.commands += commands
+            c.compiled += commands
+            c.frames_tx += sent
+            c.tx_errors += tx_errors
+            c.rounds += rounds
+
+    @property
+    def compiled(self) -> bool:
+        """Whether plain commands take the compiled way (virtual_bus/_mit_native.cpp)."""
+        return self._native is not None and self._send_raw is not None
 
     def commands(self) -> list[MitCommand]:
         """The command each motor is applying now (decoded, motor side)."""
         with self._lock:
-            return [s.cmd for s in self._state]
+            return [MitCommand(*(float(x) for x in row[_CMD])) for row in self._rows]
 
     def _index(self, joint: str | int) -> int:
         if isinstance(joint, int) and 0 <= joint < len(self.motors):
@@ -318,6 +423,13 @@ class MitDeviceGroup:
         if joint in self.joint_names:
             return self.joint_names.index(joint)
         raise VirtualBusError(f"MitDeviceGroup: no joint {joint!r}; joints: {', '.join(self.joint_names)}")
+
+
+def _vector(x: Sequence[float] | np.ndarray) -> np.ndarray:
+    """x as the contiguous float64 vector the compiled module reads (no copy when it is one)."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
+        return x
+    return np.ascontiguousarray(x, dtype=float)
 
 
 # MitEncodeError is what encode_reply raises for a non-finite state; let it surface to the
