@@ -19,13 +19,13 @@ import pytest
 
 from drivers.mit import MitMotor, MitSpecial, ReplyFlavour, model, special_frame
 from drivers.mit.codec import pack_command_uints
-from virtual_bus import mit_device
+from virtual_bus import mit_rows
 from virtual_bus.bus import HubBus
 from virtual_bus.emulator_types import SilenceableBus
 from virtual_bus.hub import Hub
 from virtual_bus.mit_device import MitDeviceGroup
 
-pytestmark = pytest.mark.skipif(mit_device._mit_native is None, reason="virtual_bus._mit_native is not built")
+pytestmark = pytest.mark.skipif(mit_rows._mit_native is None, reason="virtual_bus._mit_native is not built")
 
 WAIT = 2.0
 
@@ -157,7 +157,7 @@ def test_a_silenced_motor_sends_nothing_the_compiled_way(sides: tuple[Side, Side
 
 
 def test_the_compiled_module_refuses_arrays_that_are_not_a_group() -> None:
-    native = mit_device._mit_native
+    native = mit_rows._mit_native
     consts = np.zeros((3, native.NC))
     with pytest.raises(ValueError, match="state must have 39 values"):
         native.torques(consts, np.zeros((3, native.NF - 1)), np.zeros(3))

@@ -10,7 +10,9 @@ is integrated once every SYNC bus answered the cycle's SYNC, while the controlle
 MIT motors have no SYNC: each applies a command when it arrives and answers at once with the
 arm's state at that instant. In realtime the answer reports the arm predicted to the frame's
 arrival and the exact integration follows once the command round is complete
-(virtual_bus/mit_realtime.py says why and when a frame waits for it instead).
+(virtual_bus/mit_realtime.py says why and when a frame waits for it instead). With the arm
+released and every drive enabled, that steady state is served by a compiled loop
+(virtual_bus/mit_server.py) that hands everything else back to the code here.
 
 Frames come from the run loop (virtual_bus/emulator_loop.py, mixed in); this module decides
 what each does to the drives and the arm. The shared types are virtual_bus/emulator_types.py.
@@ -365,15 +367,6 @@ class Emulator(RunLoop):
             self._apply_brakes()
         self._mit_spans.clear()
         self._publish_state()
-
-    def _next_event_t(self) -> float:
-        """Plant time of the next scheduled drive fault or disturbance step (inf: none): what
-        makes a frame wait for the exact integration (mit_realtime.event_within)."""
-        t = self._faults[0].at_s if self._faults else math.inf
-        step = getattr(self.plant.disturbance, "step_time_s", None)
-        if step is not None and step > self.plant.t:
-            t = min(t, step)
-        return t
 
     def _compiled_server(self) -> CompiledMitServer | None:
         """The realtime MIT plant's compiled serving loop, where it applies (virtual_bus/mit_server.py)."""

@@ -28,7 +28,6 @@ another.
 from __future__ import annotations
 
 import math
-import os
 import threading
 from dataclasses import dataclass
 from types import ModuleType
@@ -51,17 +50,16 @@ from drivers.mit.codec import (
 )
 from drivers.mit.models import MitMotor
 from virtual_bus.errors import VirtualBusError
-
-try:
-    from virtual_bus import _mit_native
-except ImportError:  # not built (no compiler when the package was installed): the Python way
-    _mit_native = None
+from virtual_bus import mit_rows
+from virtual_bus.mit_rows import CMD as _CMD
+from virtual_bus.mit_rows import (FAULT, IN_ROUND, KD, KP, LAST_CMD, MODE, P_DES, P_RAW, ROUND_COMPLETE, STATE_COLUMNS,
+                                  T_FF, TRIPPED, V, V_DES, ZERO)
+from virtual_bus.mit_rows import vector as _vector
 
 __all__ = ["MitDeviceGroup", "MitDeviceCounters", "DEFAULT_WATCHDOG_S"]
 
 #: Katz CAN_TIMEOUT default: 1000 commutation cycles x 25 µs [DERIVED, FIELD_NOTES §1b].
 DEFAULT_WATCHDOG_S = 0.025
-_ROUND_COMPLETE = 0x10000  # _mit_native.command's flag: the frame completed a command round
 
 
 @dataclass(slots=True)
@@ -78,23 +76,6 @@ class MitDeviceCounters:
     rounds: int = 0
     tx_errors: int = 0
     compiled: int = 0  # commands decoded, applied and answered the compiled way
-
-
-#: Per motor, the group's state (one row of MitDeviceGroup's state array; the compiled per-frame
-#: path, virtual_bus/_mit_native.cpp, reads and writes the same rows): motor mode, fault code,
-#: watchdog tripped, commanded since the last completed round (flags as 0.0 / 1.0), the command
-#: applied (motor side), the device time of the last command or motor-mode entry (0: neither),
-#: the motor-side position that reads as 0 after SET_ZERO, and the motor-side state of the last
-#: ``set_state``.
-STATE_COLUMNS = ("motor_mode", "fault", "tripped", "in_round", "p_des", "v_des", "kp", "kd", "t_ff",
-                 "last_cmd", "zero_offset", "p_raw", "v")
-MODE, FAULT, TRIPPED, IN_ROUND, P_DES, V_DES, KP, KD, T_FF, LAST_CMD, ZERO, P_RAW, V = range(len(STATE_COLUMNS))
-_CMD = slice(P_DES, T_FF + 1)
-#: Per motor, what the compiled path needs of its configuration (read-only)
-CONST_COLUMNS = ("motor_id", "master_id", "direction", "gear_ratio", "p_lo", "p_hi", "v_lo", "v_hi", "t_lo", "t_hi",
-                 "kp_lo", "kp_hi", "kd_lo", "kd_hi", "reply_length", "flavour", "temp_byte_6", "temp_byte_7")
-if _mit_native is not None and (_mit_native.NC, _mit_native.NF) != (len(CONST_COLUMNS), len(STATE_COLUMNS)):
-    _mit_native = None  # built from another version of these columns: the Python way until rebuilt
 
 
 class MitDeviceGroup:
@@ -153,7 +134,7 @@ class MitDeviceGroup:
         for rc in self._codecs:
             rc.v.with_thresholds()
             rc.t.with_thresholds()
-        self._native = self._compiled(native, bus)
+        self._native = self._compiled(native)
         self._consts = self._constants()
         self._send_raw = getattr(bus, "send_raw", None)
         self._reply_frame = bytearray(72)  # the compiled way's reply (SocketCAN layout)
@@ -161,20 +142,18 @@ class MitDeviceGroup:
         self._lock = threading.RLock()
         self._closed = False
 
-    def _compiled(self, native: bool | None, bus: can.BusABC) -> ModuleType | None:
+    def _compiled(self, native: bool | None) -> ModuleType | None:
         """The compiled per-frame module this group uses (module doc), or None: the Python way."""
         if native is False:
             return None
-        if native and _mit_native is None:
+        if native and not mit_rows.built():
             raise VirtualBusError("MitDeviceGroup(native=True): virtual_bus._mit_native is not built "
                                   "(install a C++17 compiler and reinstall: uv sync --reinstall-package hil)")
         if not math.isfinite(self.temperature_c):
             if native:
                 raise VirtualBusError(f"MitDeviceGroup(native=True): temperature_c {self.temperature_c!r} is not finite")
             return None  # the Python way raises MitEncodeError at the first 8-byte reply, naming it
-        if native is None and os.environ.get("HIL_PLANT_NATIVE", "1").strip() == "0":
-            return None
-        return _mit_native
+        return mit_rows._mit_native if native else mit_rows.compiled_module()
 
     def _constants(self) -> np.ndarray:
         """CONST_COLUMNS of every motor, for the compiled way."""
@@ -228,7 +207,7 @@ class MitDeviceGroup:
                         c.tx_errors += 1
                     else:
                         c.frames_tx += 1
-                    if done & _ROUND_COMPLETE:
+                    if done & ROUND_COMPLETE:
                         c.rounds += 1
                         return True
                     return False
@@ -281,9 +260,8 @@ class MitDeviceGroup:
         s = self._rows[i]
         if not s[MODE] or s[FAULT]:
             return 0.0
-        p_raw, zero, v, p_des, v_des, kp, kd, t_ff = (float(s[P_RAW]), float(s[ZERO]), float(s[V]), float(s[P_DES]),
-                                                      float(s[V_DES]), float(s[KP]), float(s[KD]), float(s[T_FF]))
-        t = kp * (p_des - (p_raw - zero)) + kd * (v_des - v) + t_ff
+        row = s.tolist()  # Python floats: the law in the same double arithmetic as the compiled way
+        t = row[KP] * (row[P_DES] - (row[P_RAW] - row[ZERO])) + row[KD] * (row[V_DES] - row[V]) + row[T_FF]
         if not math.isfinite(t):
             return 0.0
         r = self.motors[i].ranges
@@ -423,13 +401,6 @@ class MitDeviceGroup:
         if joint in self.joint_names:
             return self.joint_names.index(joint)
         raise VirtualBusError(f"MitDeviceGroup: no joint {joint!r}; joints: {', '.join(self.joint_names)}")
-
-
-def _vector(x: Sequence[float] | np.ndarray) -> np.ndarray:
-    """x as the contiguous float64 vector the compiled module reads (no copy when it is one)."""
-    if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
-        return x
-    return np.ascontiguousarray(x, dtype=float)
 
 
 # MitEncodeError is what encode_reply raises for a non-finite state; let it surface to the

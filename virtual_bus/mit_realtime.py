@@ -20,6 +20,7 @@ exact integration); virtual_bus/emulator.py sequences it with the drives and the
 """
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Sequence
 
 import can
@@ -63,6 +64,17 @@ def event_within(plant: ArmPlant, faults: Sequence[DriveFaultEvent], span: float
         return True
     step = getattr(plant.disturbance, "step_time_s", None)
     return step is not None and plant.t < step <= t1
+
+
+def next_event_t(plant: ArmPlant, faults: Sequence[DriveFaultEvent]) -> float:
+    """Plant time of the next drive fault (`faults`: pending, soonest first) or disturbance step
+    after plant.t (inf: none): a frame at or after it waits for the exact integration, as
+    event_within says for one span."""
+    t = faults[0].at_s if faults else math.inf
+    step = getattr(plant.disturbance, "step_time_s", None)
+    if step is not None and step > plant.t:
+        t = min(t, step)
+    return t
 
 
 def is_special(msg: can.Message) -> bool:

@@ -26,7 +26,7 @@ import can
 import numpy as np
 
 from virtual_bus.errors import PlantError
-from virtual_bus.mit_realtime import MIT_CATCH_UP_S
+from virtual_bus.mit_realtime import MIT_CATCH_UP_S, next_event_t
 
 if TYPE_CHECKING:
     from virtual_bus.emulator import Emulator
@@ -101,7 +101,7 @@ class CompiledMitServer:
         io[native.IO_T0] = emu._t0
         io[native.IO_RETURN_BY] = time.monotonic() + RETURN_EVERY_S
         io[native.IO_DRIVES_DUE] = emu._drives_due
-        io[native.IO_STOP_AT_T] = emu._next_event_t()
+        io[native.IO_STOP_AT_T] = next_event_t(plant, emu._faults)
         io[native.IO_CATCH_UP_AT] = emu._mit_catch_up_at
         io[native.IO_SEQ] = bus.rx_seq
         io[native.IO_PLANT_T] = plant.t
