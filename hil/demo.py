@@ -30,6 +30,14 @@ PLANT_READY_TIMEOUT_S = 60.0
 WATCHDOG_GRACE_S = 0.5
 #: SCHED_FIFO priority of the controller in a realtime demo where permitted (hub, plant: 70)
 DEFAULT_PRIORITY = 80
+#: An MIT plant's priority above the hub's: each command is answered at once (compiled,
+#: virtual_bus/mit_server.py, ~10-20 µs) and the answer is in the wire's chain, so a command the
+#: hub delivers is answered without waiting for the hub's spin to the next end of frame (the
+#: hub's late hand-out changes no modelled time: arrivals are kernel-stamped). Measured at the
+#: MIT limits: the gap before a reply that follows a command, p50 60-80 -> 0 µs on CAN FD at
+#: 1751 Hz; MIT at 1517 Hz 93-180 -> 30-31 misses in 7585 cycles. CiA 402 (a Python plant that
+#: integrates after each SYNC) keeps the hub's priority: above it, 57-329 -> 79-412 at 1445 Hz.
+MIT_PLANT_ABOVE_HUB = 5
 
 
 @dataclass(frozen=True)
@@ -157,6 +165,8 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
     if priority is None:  # a realtime HIL wants its emulated hardware never to wait for a CPU
         priority = DEFAULT_PRIORITY if opts.clock == "realtime" and realtime_permitted() else 0
     emulator_priority = max(0, priority - 10)
+    mit_only = all(j.protocol == "mit" for j in cfg.joints)
+    plant_priority = emulator_priority + MIT_PLANT_ABOVE_HUB if emulator_priority and mit_only else emulator_priority
     bus_faults = list(plan.hub)
     try:
         for b in cfg.buses:
@@ -180,7 +190,7 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
         plant_faults = [a for f in plan.plant for a in ("--fault", f)]
         plant = Child.python("plant", "hil.cli", ["plant", "--config", cfg.path, "--clock", opts.clock,
                                                   "--stats-json", str(out / "plant.json"), *bus_args, *plant_faults,
-                                                  "--priority", str(emulator_priority)],
+                                                  "--priority", str(plant_priority)],
                              log_path=str(logs / "plant.log"))
         children.append(plant)
         plant.wait_line("READY", PLANT_READY_TIMEOUT_S)
@@ -246,7 +256,8 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
                             f"{last[-1] if last else _tail(ctrl)} (logs: {logs})")
         result = demo_result(cfg, opts, out, summary)
         result["zenoh_listen"] = listen or (cfg.telemetry.listen[0] if cfg.telemetry.listen else None)
-        result["realtime"] = {"priority": priority, "emulator_priority": emulator_priority, "controller_cpu": cpu}
+        result["realtime"] = {"priority": priority, "emulator_priority": emulator_priority,
+                              "plant_priority": plant_priority, "controller_cpu": cpu}
         result["exit_code"] = code
         result["faults"] = list(opts.faults)
         plant_stats = out / "plant.json"
