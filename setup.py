@@ -42,14 +42,15 @@ if wanted and not includes:
 extensions = [
     Extension(
         "virtual_bus._arm_native", ["virtual_bus/_arm_native.cpp"], include_dirs=includes,
-        depends=["virtual_bus/_mit_server.hpp", "virtual_bus/_mit_motors.hpp"],
+        depends=["virtual_bus/_mit_server.hpp", "virtual_bus/_mit_motors.hpp", "virtual_bus/_py_buffer.hpp"],
         define_macros=PINOCCHIO_DEFINES, extra_compile_args=["-std=c++17", "-O3", "-g0"], language="c++",
         optional=True,
     )
 ] if includes else []
 if wanted:  # the emulated MIT motors' per-frame work: no headers but Python's, a second to build
     extensions.append(Extension(
-        "virtual_bus._mit_native", ["virtual_bus/_mit_native.cpp"], depends=["virtual_bus/_mit_motors.hpp"],
+        "virtual_bus._mit_native", ["virtual_bus/_mit_native.cpp"],
+        depends=["virtual_bus/_mit_motors.hpp", "virtual_bus/_py_buffer.hpp"],
         extra_compile_args=["-std=c++17", "-O2", "-g0"], language="c++", optional=True,
     ))
 

@@ -323,3 +323,31 @@ def test_received_messages_are_complete_in_every_slot(tmp_path: Path) -> None:
         assert not err.is_extended_id and not err.is_fd and not err.is_remote_frame
         assert type(err.data) is bytearray and len(err.data) == err.dlc == 8
         assert err.channel == path and err.is_rx and rx.state == can.BusState.ERROR
+
+
+def test_raw_frames_for_compiled_code(hub: Hub) -> None:
+    """send_raw puts a SocketCAN frame on the wire as send does; a compiled reader gets the
+    socket and buffer only without filters, and hands back what it read as recv would."""
+    from virtual_bus import wire
+
+    with HubBus(hub.socket_path, name="raw") as raw, HubBus(hub.socket_path, name="peer") as peer:
+        raw.send_raw(wire.pack(std(0x123, 6)))
+        got = peer.recv(5.0)
+        assert got is not None and (got.arbitration_id, bytes(got.data)) == (0x123, bytes(range(6)))
+        with pytest.raises(can.CanOperationError, match="72-byte datagram is not a frame of this bus"):
+            raw.send_raw(wire.pack(can.Message(arbitration_id=1, data=bytes(12), is_fd=True)))
+        fd, buf = peer.raw_receiver()
+        assert fd == peer.fileno() and len(buf) == 256
+        peer.send(std(0x124))
+        n = 0
+        while not n:
+            select.select([raw.fileno()], [], [], 5.0)
+            fd_raw, raw_buf = raw.raw_receiver()
+            n = os.readv(fd_raw, [memoryview(raw_buf)])
+        seq = raw.rx_seq
+        msg = raw.take_datagram(n)  # what recv would have returned, the seq counted
+        assert msg is not None and msg.arbitration_id == 0x124 and raw.rx_seq == seq + 1
+        raw.note_received(raw.rx_seq + 3, 2)  # a compiled reader took three, the hub dropped two
+        assert raw.rx_seq == seq + 4 and raw.hub_drops == 2
+        peer.set_filters([{"can_id": 0x100, "can_mask": 0x7F0}])
+        assert peer.raw_receiver() is None  # the filters are applied in Python: no compiled reader

@@ -19,7 +19,7 @@ CONFIG = CONFIGS / "arm3dof_mit.toml"
 
 
 class Capture:
-    """The device side's bus: keeps the replies sent."""
+    """The device side's bus: keeps the replies sent (as messages, or as SocketCAN frames)."""
 
     channel_info = "capture"
 
@@ -28,6 +28,9 @@ class Capture:
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.sent.append(bytes(msg.data))
+
+    def send_raw(self, frame: bytes | bytearray | memoryview, timeout: float | None = None) -> None:
+        self.sent.append(bytes(frame[8:8 + frame[4]]))
 
 
 def test_answering_first_reports_the_state_integrating_first_would(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -22,6 +22,7 @@ from hil.buses import device_group, group_joints, mit_motors
 from hil.config import load_config
 from hil.plant_main import build_plant
 from tests.conftest import CONFIGS
+from tests.test_mit_realtime_emulator import Capture  # no raw receiver: the Python way only
 from virtual_bus import arm_native
 from virtual_bus.bus import HubBus
 from virtual_bus.emulator import CATCH_UP_AB4_PERIODS, MIT_PREDICT_MAX_S, EmulatedBus, Emulator, SilenceableBus
@@ -35,21 +36,6 @@ pytestmark = pytest.mark.skipif(not arm_native.available(), reason="the compiled
 CONFIG = CONFIGS / "arm3dof_mit.toml"
 WAIT = 2.0
 ROUNDS = 300
-
-
-class Capture:
-    """The replay's bus: keeps the replies (no raw receiver: the Python way only)."""
-
-    channel_info = "capture"
-
-    def __init__(self) -> None:
-        self.sent: list[bytes] = []
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.sent.append(bytes(msg.data))
-
-    def send_raw(self, frame: bytes | bytearray | memoryview, timeout: float | None = None) -> None:
-        self.sent.append(bytes(frame[8:8 + frame[4]]))
 
 
 def emulator(bus: can.BusABC) -> Emulator:

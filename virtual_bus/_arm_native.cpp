@@ -39,6 +39,8 @@
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/aba.hpp>
 
+#include "_py_buffer.hpp"
+
 namespace {
 
 constexpr const char* kCapsule = "virtual_bus._arm_native.model";
@@ -149,39 +151,6 @@ Plant* plant_of(PyObject* capsule) {
 void destroy(PyObject* capsule) {
   delete static_cast<Plant*>(PyCapsule_GetPointer(capsule, kCapsule));
 }
-
-// A float64 C-contiguous buffer of exactly `count` numbers (writable if asked), released on scope exit.
-class Buffer {
- public:
-  Buffer() = default;
-  Buffer(const Buffer&) = delete;
-  Buffer& operator=(const Buffer&) = delete;
-  ~Buffer() {
-    if (held_) PyBuffer_Release(&view_);
-  }
-
-  bool get(PyObject* obj, const char* name, Py_ssize_t count, bool writable) {
-    const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, &view_, flags) != 0) return false;
-    held_ = true;
-    if (view_.itemsize != 8 || view_.format == nullptr || std::strcmp(view_.format, "d") != 0) {
-      PyErr_Format(PyExc_ValueError, "%s must be float64", name);
-      return false;
-    }
-    if (count >= 0 && view_.len != count * 8) {
-      PyErr_Format(PyExc_ValueError, "%s must have %zd values, got %zd", name, count, view_.len / 8);
-      return false;
-    }
-    return true;
-  }
-
-  double* data() const { return static_cast<double*>(view_.buf); }
-  Py_ssize_t size() const { return view_.len / 8; }
-
- private:
-  Py_buffer view_{};
-  bool held_ = false;
-};
 
 bool joint_model(const std::string& kind, const double* axis, pinocchio::JointModel& out) {
   using namespace pinocchio;

@@ -31,52 +31,11 @@
 #include <cstring>
 
 #include "_mit_motors.hpp"
+#include "_py_buffer.hpp"
 
 namespace {
 
 using namespace mit;
-
-// A C-contiguous buffer (float64 unless `bytes`), released on scope exit.
-class Buffer {
- public:
-  Buffer() = default;
-  Buffer(const Buffer&) = delete;
-  Buffer& operator=(const Buffer&) = delete;
-  ~Buffer() {
-    if (held_) PyBuffer_Release(&view_);
-  }
-
-  // float64 with `count` values (count < 0: any multiple of `row`)
-  bool doubles(PyObject* obj, const char* name, Py_ssize_t count, bool writable) {
-    if (!get(obj, writable, true)) return false;
-    if (view_.itemsize != 8 || view_.format == nullptr || std::strcmp(view_.format, "d") != 0) {
-      PyErr_Format(PyExc_ValueError, "%s must be float64", name);
-      return false;
-    }
-    if (view_.len != count * 8) {
-      PyErr_Format(PyExc_ValueError, "%s must have %zd values, got %zd", name, count, view_.len / 8);
-      return false;
-    }
-    return true;
-  }
-
-  bool bytes(PyObject* obj, bool writable) { return get(obj, writable, false); }
-
-  double* data() const { return static_cast<double*>(view_.buf); }
-  std::uint8_t* raw() const { return static_cast<std::uint8_t*>(view_.buf); }
-  Py_ssize_t len() const { return view_.len; }
-
- private:
-  bool get(PyObject* obj, bool writable, bool format) {
-    const int flags = PyBUF_C_CONTIGUOUS | (format ? PyBUF_FORMAT : 0) | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, &view_, flags) != 0) return false;
-    held_ = true;
-    return true;
-  }
-
-  Py_buffer view_{};
-  bool held_ = false;
-};
 
 // n motors: from consts (n × NC); state must then be n × NF.
 bool group_arrays(PyObject* consts_obj, PyObject* state_obj, Buffer& consts, Buffer& state, Py_ssize_t& n) {
@@ -93,7 +52,7 @@ bool group_arrays(PyObject* consts_obj, PyObject* state_obj, Buffer& consts, Buf
     return false;
   }
   n = len / (NC * 8);
-  return consts.doubles(consts_obj, "consts", n * NC, false) && state.doubles(state_obj, "state", n * NF, true);
+  return consts.get(consts_obj, "consts", n * NC, false) && state.get(state_obj, "state", n * NF, true);
 }
 
 PyObject* py_torques(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
@@ -103,7 +62,7 @@ PyObject* py_torques(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   }
   Buffer consts, state, out;
   Py_ssize_t n = 0;
-  if (!group_arrays(args[0], args[1], consts, state, n) || !out.doubles(args[2], "out", n, true)) return nullptr;
+  if (!group_arrays(args[0], args[1], consts, state, n) || !out.get(args[2], "out", n, true)) return nullptr;
   for (Py_ssize_t i = 0; i < n; ++i) out.data()[i] = joint_torque(consts.data() + i * NC, state.data() + i * NF);
   Py_RETURN_NONE;
 }
@@ -115,8 +74,8 @@ PyObject* py_publish(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   }
   Buffer consts, state, q, dq;
   Py_ssize_t n = 0;
-  if (!group_arrays(args[0], args[1], consts, state, n) || !q.doubles(args[2], "q", n, false) ||
-      !dq.doubles(args[3], "dq", n, false))
+  if (!group_arrays(args[0], args[1], consts, state, n) || !q.get(args[2], "q", n, false) ||
+      !dq.get(args[3], "dq", n, false))
     return nullptr;
   for (Py_ssize_t i = 0; i < n; ++i) publish(consts.data() + i * NC, state.data() + i * NF, q.data()[i], dq.data()[i]);
   Py_RETURN_NONE;
