@@ -67,7 +67,7 @@ def test_arbitration_lowest_id_first_and_per_client_fifo(sock: str, buses: list[
 
 
 def test_standard_beats_extended_at_equal_base_id(sock: str, buses: list[HubBus]) -> None:
-    with Hub(sock, bitrate=5_000) as _hub:
+    with Hub(sock, bitrate=5_000):
         a, b, c, d = (open_bus(buses, sock) for _ in range(4))
         mon = open_bus(buses, sock)
         a.send(std(0x7FF))
@@ -121,14 +121,14 @@ def test_virtual_timing_load_accounting_is_exact(sock: str, buses: list[HubBus])
 
 
 def test_worst_case_stuffing_option(sock: str, buses: list[HubBus]) -> None:
-    with Hub(sock, timing="virtual", stuffing="worst") as _hub:
+    with Hub(sock, timing="virtual", stuffing="worst"):
         tx, rx = open_bus(buses, sock), open_bus(buses, sock)
         tx.send(std(0x10))
         assert recv_n(rx, 1)[0].timestamp == pytest.approx(135e-6)
 
 
 def test_fd_frames_use_two_bit_rates(sock: str, buses: list[HubBus]) -> None:
-    with Hub(sock, timing="virtual", data_bitrate=5_000_000) as _hub:
+    with Hub(sock, timing="virtual", data_bitrate=5_000_000):
         tx, rx = open_bus(buses, sock, fd=True), open_bus(buses, sock, fd=True)
         classic = open_bus(buses, sock)  # no FD: like a socket without CAN_RAW_FD_FRAMES
         msg = can.Message(arbitration_id=0x10, is_extended_id=False, is_fd=True,
