@@ -134,8 +134,7 @@ struct MitServer {
     for (size_t k = 0; k < span_end.size(); ++k) {
       const double duration = span_end[k] - t;
       if (!hold(span_tau[k], duration > 0.0 ? duration : 0.0)) return false;
-      if (duration > 0.0) t += duration;
-      t = span_end[k];
+      t = span_end[k];  // as advance_to: the span's end, exactly
     }
     span_end.clear();
     publish(q, v);

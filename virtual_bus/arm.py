@@ -11,10 +11,10 @@ are built (virtual_bus.arm_native) the sub-steps run there, on the same stage in
 from __future__ import annotations
 
 import math
-from types import ModuleType
 from collections.abc import Callable, Sequence
 from functools import lru_cache
 from itertools import cycle, islice
+from types import ModuleType
 
 import numpy as np
 import pinocchio as pin

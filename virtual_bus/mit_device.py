@@ -135,7 +135,8 @@ class MitDeviceGroup:
             rc.v.with_thresholds()
             rc.t.with_thresholds()
         self._native = self._compiled(native)
-        self._consts = self._constants()
+        self._consts = mit_rows.constants(self.motors, self.reply_length, self.reply_flavour, self.temperature_c,
+                                          temperature_bytes=self._native is not None)
         self._send_raw = getattr(bus, "send_raw", None)
         self._reply_frame = bytearray(72)  # the compiled way's reply (SocketCAN layout)
         self._reply_views = {16: memoryview(self._reply_frame)[:16], 72: memoryview(self._reply_frame)}
@@ -154,21 +155,6 @@ class MitDeviceGroup:
                 raise VirtualBusError(f"MitDeviceGroup(native=True): temperature_c {self.temperature_c!r} is not finite")
             return None  # the Python way raises MitEncodeError at the first 8-byte reply, naming it
         return mit_rows._mit_native if native else mit_rows.compiled_module()
-
-    def _constants(self) -> np.ndarray:
-        """CONST_COLUMNS of every motor, for the compiled way."""
-        damiao = self.reply_flavour is ReplyFlavour.DAMIAO
-        rows = []
-        for m in self.motors:
-            r = m.ranges
-            b6 = b7 = 0  # the temperature bytes of an 8-byte reply, as the codec writes them
-            if self._native is not None and self.reply_length == 8:
-                b6, b7 = encode_reply(m.motor_id, 0.0, 0.0, 0.0, r, temperature=self.temperature_c, error=0, length=8,
-                                      flavour=self.reply_flavour, temperature_driver=self.temperature_c)[6:8]
-            rows.append([m.motor_id, m.master_id, m.direction, m.gear_ratio, r.p_min, r.p_max, r.v_min, r.v_max,
-                         r.t_min, r.t_max, r.kp_min, r.kp_max, r.kd_min, r.kd_max, self.reply_length, int(damiao),
-                         b6, b7])
-        return np.ascontiguousarray(rows, dtype=float)
 
     # ------------------------------------------------------------------ emulator interface
 

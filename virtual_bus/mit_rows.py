@@ -8,9 +8,14 @@ from __future__ import annotations
 
 import os
 from types import ModuleType
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
+
+from drivers.mit.codec import ReplyFlavour, encode_reply
+
+if TYPE_CHECKING:
+    from drivers.mit.models import MitMotor
 
 try:
     from virtual_bus import _mit_native
@@ -35,6 +40,23 @@ if _mit_native is not None and (_mit_native.NC, _mit_native.NF) != (len(CONST_CO
 
 #: _mit_native.command's flag: the frame completed a command round
 ROUND_COMPLETE = 0x10000
+
+
+def constants(motors: Sequence[MitMotor], reply_length: int, flavour: ReplyFlavour, temperature_c: float, *,
+              temperature_bytes: bool) -> np.ndarray:
+    """CONST_COLUMNS of every motor, for the compiled way; with `temperature_bytes`, an 8-byte
+    reply's temperature bytes as the codec writes them (else 0: the Python way writes its own)."""
+    rows = []
+    for m in motors:
+        r = m.ranges
+        b6 = b7 = 0
+        if temperature_bytes and reply_length == 8:
+            b6, b7 = encode_reply(m.motor_id, 0.0, 0.0, 0.0, r, temperature=temperature_c, error=0, length=8,
+                                  flavour=flavour, temperature_driver=temperature_c)[6:8]
+        rows.append([m.motor_id, m.master_id, m.direction, m.gear_ratio, r.p_min, r.p_max, r.v_min, r.v_max,
+                     r.t_min, r.t_max, r.kp_min, r.kp_max, r.kd_min, r.kd_max, reply_length,
+                     int(flavour is ReplyFlavour.DAMIAO), b6, b7])
+    return np.ascontiguousarray(rows, dtype=float)
 
 
 def compiled_module() -> ModuleType | None:
