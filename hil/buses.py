@@ -126,8 +126,10 @@ def command_lag(protocol: str, io_schedule: str) -> int:
     return 1 if io_schedule == "overlapped" and protocol == "mit" else 0
 
 
-def device_group(group: BusGroup, bus: can.BusABC, *, lockstep: bool) -> Any:
-    """The emulated drives (device side) of one bus group, for the plant emulator."""
+def device_group(group: BusGroup, bus: can.BusABC, *, lockstep: bool, answer_delay_s: float = 0.0) -> Any:
+    """The emulated drives (device side) of one bus group, for the plant emulator; their
+    answers are ready `answer_delay_s` after the frame they answer, where the bus takes ready
+    times (virtual_bus.bus.HubBus.takes_ready_at)."""
     if group.protocol == "cia402":
         from virtual_bus.cia402_device import Cia402DeviceGroup
 
@@ -137,7 +139,7 @@ def device_group(group: BusGroup, bus: can.BusABC, *, lockstep: bool) -> Any:
 
     flavour = mit_flavour(group)
     return MitDeviceGroup(bus, mit_motors(group), lockstep=lockstep, reply_flavour=flavour,
-                          reply_length=8 if flavour is ReplyFlavour.DAMIAO else 6)
+                          reply_length=8 if flavour is ReplyFlavour.DAMIAO else 6, answer_delay_s=answer_delay_s)
 
 
 def close_all(buses: Sequence[can.BusABC]) -> None:

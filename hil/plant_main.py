@@ -67,8 +67,9 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
             bus = open_bus(g.bus)
             opened.append(bus)
             tx = SilenceableBus(bus)
-            emulated.append(EmulatedBus(bus=bus, group=device_group(g, tx, lockstep=clock == "lockstep"),
-                                        indices=g.indices, silencer=tx))
+            group = device_group(g, tx, lockstep=clock == "lockstep",
+                                 answer_delay_s=cfg.scenario.plant_answer_delay_s)
+            emulated.append(EmulatedBus(bus=bus, group=group, indices=g.indices, silencer=tx))
         emulator = Emulator(plant, emulated, clock=clock, period_s=1.0 / cfg.controller.rate_hz, faults=events)
         previous = {sig: signal.signal(sig, lambda *_: emulator.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
         # Everything built so far (Pinocchio model, object dictionaries, ~40 000 objects) lives for

@@ -59,6 +59,9 @@ class Scenario:
     disturbance: DisturbanceSpec
     controller: str = "ismc"
     controller_params: dict[str, Any] = field(default_factory=dict)
+    #: the emulated drives' turnaround: a request's end of frame to its answer ready for the wire
+    #: (0: at once, as the bus-limited rate assumes; the plant process's wake-up is not it)
+    plant_answer_delay_s: float = 0.0
 
     @property
     def dt(self) -> float:
@@ -115,6 +118,7 @@ def parse_scenario(data: dict[str, Any], path: str) -> Scenario:
     plant_t = root.table("plant", required=True)
     plant_urdf = urdf(plant_t)
     substep = plant_t.number("substep_s", 1e-4, lo=1e-6, hi=1e-4)
+    answer_delay_us = plant_t.number("answer_delay_us", 0.0, lo=0.0, hi=1000.0)
     plant_t.finish()
 
     model_t = root.table("model", required=True)
@@ -149,5 +153,5 @@ def parse_scenario(data: dict[str, Any], path: str) -> Scenario:
         steady_after_s=steady, plant_urdf=plant_urdf, plant_substep_s=substep, model_urdf=model_urdf,
         model_mass_scale=mass_scale, reference=reference, initial_error=initial_error,
         initial_velocity_error=initial_velocity_error, disturbance=disturbance, controller=controller,
-        controller_params=params,
+        controller_params=params, plant_answer_delay_s=answer_delay_us * 1e-6,
     )

@@ -94,6 +94,23 @@ def test_scenario_errors_name_field(tmp_path: Path) -> None:
         load_scenario(path)
 
 
+@pytest.mark.parametrize("value, error", [(None, None), ("40.0", None),
+                                          ("-1.0", r"plant\.answer_delay_us: .*-1"), ('"fast"', r"plant\.answer_delay_us")])
+def test_the_emulated_drives_turnaround_is_read_in_microseconds(tmp_path: Path, value: str | None,
+                                                                error: str | None) -> None:
+    text = (CONFIGS / "scenarios" / "arm3dof.toml").read_text().replace('"../urdf/', f'"{CONFIGS}/urdf/')
+    if value is not None:
+        text = text.replace("substep_s = 1e-4", f"substep_s = 1e-4\nanswer_delay_us = {value}")
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    if error is not None:
+        with pytest.raises(ConfigError, match=error):
+            load_scenario(path)
+        return
+    expected = 0.0 if value is None else float(value) * 1e-6
+    assert load_scenario(path).plant_answer_delay_s == pytest.approx(expected)
+
+
 def test_cli_config_error_is_one_line_and_nonzero(tmp_path: Path) -> None:
     path = write(tmp_path, BASE.replace("node_id = 2", "node_id = 0", 1))
     proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--config", str(path), "--duration", "1"],

@@ -34,6 +34,7 @@ _RECV_FLAGS = socket.MSG_DONTWAIT
 _HDR = wire.HEADER.unpack_from
 _TRL = wire.RX_TRAILER.unpack_from
 _TRL_SIZE = wire.RX_TRAILER.size
+_READY_INTO, _READY_SIZE = wire.TX_TRAILER.pack_into, wire.TX_TRAILER.size
 _EFF, _RTR, _ERR = wire.CAN_EFF_FLAG, wire.CAN_RTR_FLAG, wire.CAN_ERR_FLAG
 _EFF_MASK, _SFF_MASK = wire.CAN_EFF_MASK, wire.CAN_SFF_MASK
 _CAN_ERR_BUSOFF = 0x40
@@ -71,9 +72,11 @@ class HubBus(can.BusABC):
         self._seq = 0
         self._rx = bytearray(256)
         self._rx_view = memoryview(self._rx)
-        self._tx = bytearray(wire.CANFD_MTU)
+        self._tx = bytearray(wire.TX_CANFD_SIZE)
         self._tx_view = memoryview(self._tx)
-        self._tx_frames = {wire.CAN_MTU: self._tx_view[:wire.CAN_MTU], wire.CANFD_MTU: self._tx_view}
+        # the frame alone, and the frame with its ready time (wire.TX_TRAILER), by frame size
+        self._tx_frames = {n: self._tx_view[:n] for n in (wire.CAN_MTU, wire.CANFD_MTU)}
+        self._tx_stamped = {n: self._tx_view[:n + _READY_SIZE] for n in (wire.CAN_MTU, wire.CANFD_MTU)}
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             welcome = self._connect(sock, path, connect_timeout, name)
@@ -132,8 +135,14 @@ class HubBus(can.BusABC):
                 raise HubInitError(f"hub at {path} refused the handshake: {msg.get('error')}")
 
     # --- python-can API ---------------------------------------------------------------------
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Queue msg on this node's TX FIFO at the hub.
+    #: send and send_raw take ``ready_at``: the emulated drives' answers tell the hub when the
+    #: drive they model had them ready (wire.TX_TRAILER), so their process's wake-up is not the
+    #: answer's turnaround. Other buses have no such thing: the drives look for this attribute.
+    takes_ready_at = True
+
+    def send(self, msg: can.Message, timeout: float | None = None, *, ready_at: float | None = None) -> None:
+        """Queue msg on this node's TX FIFO at the hub; `ready_at`: when it was ready, in the
+        clock of received timestamps (e.g. a request's timestamp plus a drive's turnaround).
 
         :raises can.CanOperationError: bus shut down, FD frame on a classic bus, error frame.
         :raises HubTimeoutError: the transmit buffer stayed full for `timeout` seconds.
@@ -148,12 +157,19 @@ class HubBus(can.BusABC):
         if msg.is_error_frame:
             raise can.CanOperationError(f"{self.channel}: error frames are made by the bus, "
                                         "not sent (use the hub's fault injection)")
-        self._send_datagram(self._tx_frames[wire.pack_into(self._tx, msg)], timeout)
+        size = wire.pack_into(self._tx, msg)
+        if ready_at is None:
+            self._send_datagram(self._tx_frames[size], timeout)
+        else:
+            _READY_INTO(self._tx, size, ready_at)
+            self._send_datagram(self._tx_stamped[size], timeout)
 
-    def send_raw(self, frame: bytes | bytearray | memoryview, timeout: float | None = None) -> None:
+    def send_raw(self, frame: bytes | bytearray | memoryview, timeout: float | None = None, *,
+                 ready_at: float | None = None) -> None:
         """Queue one frame already in SocketCAN layout (a 16-byte can_frame or a 72-byte
         canfd_frame): the emulated motors' compiled replies (virtual_bus/_mit_native.cpp) skip
-        building a can.Message. The hub checks the frame as it checks every frame.
+        building a can.Message. The hub checks the frame as it checks every frame. `ready_at`:
+        as in :meth:`send`.
 
         :raises can.CanOperationError: bus shut down, a size that is neither, FD on a classic bus.
         :raises HubTimeoutError, HubConnectionLost: as :meth:`send`.
@@ -164,7 +180,12 @@ class HubBus(can.BusABC):
         if size != wire.CAN_MTU and not (size == wire.CANFD_MTU and self._fd):
             raise can.CanOperationError(f"{self.channel}: a {size}-byte datagram is not a frame of this bus "
                                         f"({wire.CAN_MTU}{f' or {wire.CANFD_MTU}' if self._fd else ''} bytes)")
-        self._send_datagram(frame, timeout)
+        if ready_at is None:
+            self._send_datagram(frame, timeout)
+        else:
+            self._tx[:size] = frame
+            _READY_INTO(self._tx, size, ready_at)
+            self._send_datagram(self._tx_stamped[size], timeout)
 
     def _send_datagram(self, frame: bytes | bytearray | memoryview, timeout: float | None) -> None:
         """One datagram to the hub, waiting up to `timeout` while its socket buffer is full."""

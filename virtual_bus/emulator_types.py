@@ -60,22 +60,24 @@ class SilenceableBus:
         self._bus = bus
         self.silenced: set[int] = set()
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+    def send(self, msg: can.Message, timeout: float | None = None, **ready_at: float) -> None:
+        """`ready_at=` only where the wrapped bus takes it (HubBus.takes_ready_at)."""
         if self.silenced and _sender_node(msg) in self.silenced:
             return
-        self._bus.send(msg, timeout)
+        self._bus.send(msg, timeout, **ready_at)
 
     @property
-    def send_raw(self) -> Callable[[bytes | bytearray | memoryview], None] | None:
+    def send_raw(self) -> Callable[..., None] | None:
         """The wrapped bus's send_raw (HubBus), with silenced nodes swallowed; None without one."""
         send = getattr(self._bus, "send_raw", None)
         if send is None:
             return None
 
-        def send_raw(frame: bytes | bytearray | memoryview, timeout: float | None = None) -> None:
+        def send_raw(frame: bytes | bytearray | memoryview, timeout: float | None = None,
+                     **ready_at: float) -> None:
             if self.silenced and _raw_sender_node(frame) in self.silenced:
                 return
-            send(frame, timeout)
+            send(frame, timeout, **ready_at)
 
         return send_raw
 

@@ -19,7 +19,11 @@ arbitration order (deterministic lockstep, faster than real time). In virtual ti
 run is busy time, so ``load`` is 1.0 and the useful numbers are bits and busy_s per cycle.
 
 Protocol (see virtual_bus.wire): client -> hub datagrams are a bare can_frame (16 B) or
-canfd_frame (72 B), or a control message ``b"HILc" + JSON``. Hub -> client datagrams are a frame
+canfd_frame (72 B), either optionally followed by TX_TRAILER (f64: when the sender had it ready,
+in the delivered timestamps' clock), or a control message ``b"HILc" + JSON``. A ready time
+stands for the frame's arrival in realtime timing, bounded to the frame's own duration before
+the hub had it and never after: an emulated drive answers when the drive it models would, not
+when its process woke up (the hub's own wake-ups are kept out the same way, by kernel stamps). Hub -> client datagrams are a frame
 followed by RX_TRAILER (timestamp f64, flags u32 (1 = own echo), per-client sequence u32 that
 also counts frames dropped for that client), or a control message. Control ops:
 
@@ -221,9 +225,10 @@ class Hub(HubSockets, HubControl):
         return False
 
     # --- the wire model ---------------------------------------------------------------------
-    def _queue_frame(self, c: Client, data: bytes, arrival: float) -> None:
+    def _queue_frame(self, c: Client, data: bytes, arrival: float, ready: float | None = None) -> None:
         # everything the wire model needs follows from the 8-byte header and the size: decoded
-        # (strictly) once per kind of frame, then looked up
+        # (strictly) once per kind of frame, then looked up; `ready`: when the sender had it
+        # ready, in delivered-timestamp seconds (wire.TX_TRAILER; realtime only)
         kind = _U64(data)[0] << 1 | (len(data) == wire.CANFD_MTU)
         info = self._kinds.get(kind)
         if info is None:
@@ -231,7 +236,7 @@ class Hub(HubSockets, HubControl):
             if len(self._kinds) >= _KIND_CACHE_MAX:
                 self._kinds.clear()
             self._kinds[kind] = info
-        if info is False:
+        if info is False or (ready is not None and not math.isfinite(ready)):
             c.malformed += 1
             self.malformed += 1
             return
@@ -239,7 +244,22 @@ class Hub(HubSockets, HubControl):
             self.drops["busoff"] += 1
             return
         key, bits, dur, arb_id, extended = info
+        if ready is not None and self._realtime:
+            arrival = self._ready_arrival(c, arrival, ready - self._epoch, dur)
         c.fifo.append(Pending(data, key, arrival, bits, dur, c, arb_id, extended))
+
+    @staticmethod
+    def _ready_arrival(c: Client, arrival: float, ready: float, dur: float) -> float:
+        """A frame's arrival on the wire model given the time its sender had it ready (bus
+        clock): that time, but never after the frame reached the hub, nor more than the
+        frame's own duration before it -- its end, and so its delivery, is never before the hub
+        had it (earlier than that the sender is counted late)."""
+        c.ready_stamped += 1
+        earliest = arrival - dur
+        if ready < earliest:
+            c.ready_late += 1
+            return earliest
+        return ready if ready < arrival else arrival
 
     def _advance(self) -> None:
         now = self._wall() if self._realtime else math.inf

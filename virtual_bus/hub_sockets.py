@@ -27,6 +27,9 @@ _ANC_SIZE = socket.CMSG_SPACE(16)
 _TIMESPEC = struct.Struct("@ll")
 SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _TRAILER_INTO = wire.RX_TRAILER.pack_into
+_READY = wire.TX_TRAILER.unpack_from
+_READY_SIZE = wire.TX_TRAILER.size
+_FRAME_SIZES = wire.CLIENT_FRAME_SIZES
 
 
 class Client:
@@ -34,7 +37,7 @@ class Client:
 
     __slots__ = ("cid", "sock", "fileno", "name", "pid", "role", "ready", "recv_own", "fd",
                  "filters", "fifo", "tx", "rx", "rx_drops", "malformed", "discarded", "seq",
-                 "connected")
+                 "connected", "ready_stamped", "ready_late")
 
     def __init__(self, cid: int, sock: socket.socket) -> None:
         self.cid, self.sock, self.fileno = cid, sock, sock.fileno()
@@ -43,6 +46,9 @@ class Client:
         self.filters: list[tuple[int, int, bool | None]] | None = None
         self.fifo: deque[Pending] = deque()
         self.tx = self.rx = self.rx_drops = self.malformed = self.discarded = self.seq = 0
+        # frames that came with a ready time (wire.TX_TRAILER); those whose ready time was more
+        # than their own frame time before the hub had them (started a frame time before then)
+        self.ready_stamped = self.ready_late = 0
         self.connected = True
 
     def accepts(self, arb_id: int, extended: bool) -> bool:
@@ -60,7 +66,8 @@ class Client:
         return {"id": self.cid, "name": self.name, "pid": self.pid, "connected": self.connected,
                 "tx": self.tx, "rx": self.rx, "rx_drops": self.rx_drops,
                 "malformed": self.malformed, "tx_discarded": self.discarded,
-                "tx_queued": len(self.fifo)}
+                "tx_queued": len(self.fifo), "ready_stamped": self.ready_stamped,
+                "ready_late": self.ready_late}
 
 
 def _set_timer_slack_1ns() -> None:
@@ -108,7 +115,7 @@ class HubSockets:
     if TYPE_CHECKING:  # the Hub's and HubControl's, which this mixin calls
         def _loop(self) -> None: ...
         def _wall(self) -> float: ...
-        def _queue_frame(self, c: Client, data: bytes, arrival: float) -> None: ...
+        def _queue_frame(self, c: Client, data: bytes, arrival: float, ready: float | None = None) -> None: ...
         def _control(self, c: Client, data: bytes) -> None: ...
 
     # --- lifecycle --------------------------------------------------------------------------
@@ -262,7 +269,7 @@ class HubSockets:
                 self._remove(c, drain=True)  # EOF: the client closed its end
                 return
             size = len(data)
-            if size == wire.CAN_MTU or size == wire.CANFD_MTU:
+            if size in _FRAME_SIZES:
                 arrival = self._free_at
                 if self._realtime:
                     if anc:
@@ -270,7 +277,11 @@ class HubSockets:
                         arrival = (sec * 1_000_000_000 + nsec - self._epoch_ns) * 1e-9
                     else:
                         arrival = self._wall()
-                self._queue_frame(c, data, arrival)
+                if size == wire.CAN_MTU or size == wire.CANFD_MTU:
+                    self._queue_frame(c, data, arrival)
+                else:  # the frame, then when its sender had it ready (wire.TX_TRAILER)
+                    mtu = size - _READY_SIZE
+                    self._queue_frame(c, data[:mtu], arrival, _READY(data, mtu)[0])
             else:
                 self._control(c, data)
         if len(c.fifo) >= self.tx_fifo_len:

@@ -6,7 +6,8 @@ Behaves like the Katz firmware (FIELD_NOTES §1b) as far as the host can see:
   T = kp (p_des - p) + kd (v_des - v) + t_ff, evaluated with the current state and clamped to
   the T range (motor side);
 - every frame addressed to a motor with DLC 8 is answered at once with the state of the last
-  ``set_state``, quantized by the codec (frames of another DLC are ignored, as the ISR does);
+  ``set_state``, quantized by the codec (frames of another DLC are ignored, as the ISR does),
+  ready ``answer_delay_s`` after the frame's end on a bus that takes ready times (HubBus);
 - watchdog: no command for ``watchdog_s`` while in motor mode -> commands zeroed (zero torque,
   motor stays in motor mode, the next command re-arms it). Evaluated in ``poll(now)``.
 
@@ -40,7 +41,6 @@ from drivers.errors import ProtocolDecodeError
 from drivers.mit.codec import (
     REPLY_DLCS,
     MitCommand,
-    MitEncodeError,
     MitSpecial,
     ReplyFlavour,
     classify,
@@ -89,6 +89,7 @@ class MitDeviceGroup:
     :param native: plain commands through the compiled module (virtual_bus/_mit_native.cpp):
         None = where it is built and ``HIL_PLANT_NATIVE`` is not 0, True = required, False = never.
         It needs a bus with ``send_raw`` (HubBus); on any other bus the Python way answers.
+    :param answer_delay_s: the firmware's turnaround, from a frame's end to its answer (0: at once).
     """
 
     def __init__(
@@ -102,6 +103,7 @@ class MitDeviceGroup:
         reply_flavour: ReplyFlavour = ReplyFlavour.CUBEMARS,
         temperature_c: float = 25.0,
         native: bool | None = None,
+        answer_delay_s: float = 0.0,
     ) -> None:
         if not motors:
             raise VirtualBusError("MitDeviceGroup: no motors")
@@ -109,6 +111,8 @@ class MitDeviceGroup:
             raise VirtualBusError(f"MitDeviceGroup: reply_length must be 6 or 8, got {reply_length!r}")
         if not math.isfinite(watchdog_s):
             raise VirtualBusError(f"MitDeviceGroup: watchdog_s must be finite, got {watchdog_s!r}")
+        if not (math.isfinite(answer_delay_s) and answer_delay_s >= 0.0):
+            raise VirtualBusError(f"MitDeviceGroup: answer_delay_s must be finite and >= 0, got {answer_delay_s!r}")
         self.motors: tuple[MitMotor, ...] = tuple(motors)
         self.joint_names: tuple[str, ...] = tuple(m.name for m in self.motors)
         self._by_id: dict[int, int] = {}
@@ -138,6 +142,8 @@ class MitDeviceGroup:
         self._consts = mit_rows.constants(self.motors, self.reply_length, self.reply_flavour, self.temperature_c,
                                           temperature_bytes=self._native is not None)
         self._send_raw = getattr(bus, "send_raw", None)
+        #: added to a frame's timestamp for its answer's ready time; None: the bus takes none
+        self.answer_delay_s: float | None = answer_delay_s if getattr(bus, "takes_ready_at", False) is True else None
         self._reply_frame = bytearray(72)  # the compiled way's reply (SocketCAN layout)
         self._reply_views = {16: memoryview(self._reply_frame)[:16], 72: memoryview(self._reply_frame)}
         self._lock = threading.RLock()
@@ -182,13 +188,15 @@ class MitDeviceGroup:
             c = self.counters
             c.frames_rx += 1
             data = msg.data
+            ready = None if self.answer_delay_s is None else msg.timestamp + self.answer_delay_s
             if self._native is not None and self._send_raw is not None:
                 done = self._native.command(self._consts, self._m, i, data, now, msg.is_fd, self._reply_frame)
                 if done:  # a plain command in motor mode, applied and answered (module doc)
                     c.commands += 1
                     c.compiled += 1
                     try:
-                        self._send_raw(self._reply_views[done & 0xFF])
+                        view = self._reply_views[done & 0xFF]
+                        self._send_raw(view) if ready is None else self._send_raw(view, ready_at=ready)
                     except can.CanError:
                         c.tx_errors += 1
                     else:
@@ -216,7 +224,7 @@ class MitDeviceGroup:
             else:
                 c.specials += 1
                 self._special(s, kind, now)
-            self._reply(i, msg.is_fd)
+            self._reply(i, msg.is_fd, ready)
             return kind is None and self._round_complete()
 
     def _special(self, s: np.ndarray, kind: MitSpecial | None, now: float) -> None:
@@ -253,7 +261,8 @@ class MitDeviceGroup:
         r = self.motors[i].ranges
         return min(max(t, r.t_min), r.t_max)
 
-    def _reply(self, i: int, fd: bool) -> None:
+    def _reply(self, i: int, fd: bool, ready: float | None) -> None:
+        """The answer; a non-finite state raises MitEncodeError to the emulator (a plant bug)."""
         m, s = self.motors[i], self._rows[i]
         fault = int(s[FAULT])
         if self.reply_flavour is ReplyFlavour.DAMIAO:
@@ -267,7 +276,7 @@ class MitDeviceGroup:
         )
         msg = can.Message(arbitration_id=m.master_id, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
         try:
-            self._bus.send(msg)
+            self._bus.send(msg) if ready is None else self._bus.send(msg, ready_at=ready)
         except can.CanError:
             self.counters.tx_errors += 1
             return
@@ -388,7 +397,3 @@ class MitDeviceGroup:
             return self.joint_names.index(joint)
         raise VirtualBusError(f"MitDeviceGroup: no joint {joint!r}; joints: {', '.join(self.joint_names)}")
 
-
-# MitEncodeError is what encode_reply raises for a non-finite state; let it surface to the
-# emulator (a NaN plant state is a plant bug, not a bus condition).
-_ = MitEncodeError

@@ -15,6 +15,9 @@ is not a CAN FD length, unknown FD flag bits or an id that does not fit its form
 
 Hub -> client datagrams append a 16-byte :data:`RX_TRAILER` (delivery timestamp, flags,
 per-client sequence number): the role SO_TIMESTAMPNS and MSG_DONTROUTE play on a kernel socket.
+Client -> hub frames may append an 8-byte :data:`TX_TRAILER`: when the frame was ready for the
+wire, in the hub's clock (an emulated drive's modelled answer time, not its process's wake-up;
+the hub bounds it: virtual_bus.hub).
 """
 from __future__ import annotations
 
@@ -54,6 +57,12 @@ RX_TRAILER = struct.Struct("<dII")
 RX_FLAG_ECHO = 0x1  # the receiver sent this frame itself (receive_own_messages): is_rx False
 RX_CAN_SIZE = CAN_MTU + RX_TRAILER.size
 RX_CANFD_SIZE = CANFD_MTU + RX_TRAILER.size
+#: Client -> hub metadata after a frame (optional): the time (s, the hub clock of RX_TRAILER's
+#: stamps) at which the sender had the frame ready -- the role of SO_TXTIME's launch time, told
+#: after the fact by an emulated node whose process woke up later than the node it models would.
+TX_TRAILER = struct.Struct("<d")
+TX_CAN_SIZE = CAN_MTU + TX_TRAILER.size
+TX_CANFD_SIZE = CANFD_MTU + TX_TRAILER.size
 
 
 class Frame(NamedTuple):
@@ -258,7 +267,9 @@ def unpack(buf: bytes | bytearray | memoryview, timestamp: float = 0.0) -> can.M
 # b"HILc" + a UTF-8 JSON object. Never 16/72/32/88 bytes long (padded with JSON whitespace if
 # need be), so the datagram size alone tells a control message from a frame.
 CONTROL_MAGIC = b"HILc"
-_FRAME_SIZES = frozenset((CAN_MTU, CANFD_MTU, RX_CAN_SIZE, RX_CANFD_SIZE))
+#: client -> hub datagrams that are frames: bare, or followed by their ready time
+CLIENT_FRAME_SIZES = frozenset((CAN_MTU, CANFD_MTU, TX_CAN_SIZE, TX_CANFD_SIZE))
+_FRAME_SIZES = CLIENT_FRAME_SIZES | {RX_CAN_SIZE, RX_CANFD_SIZE}  # never the size of a control message
 
 
 def encode_control(obj: dict) -> bytes:
