@@ -10,6 +10,7 @@ replies must be the same bytes and the arm the same state.
 """
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from tests.test_mit_realtime_emulator import Capture  # no raw receiver: the Pyt
 from virtual_bus import arm_native
 from virtual_bus.bus import HubBus
 from virtual_bus.emulator import CATCH_UP_AB4_PERIODS, MIT_PREDICT_MAX_S, EmulatedBus, Emulator, SilenceableBus
-from virtual_bus.hub import Hub
+from virtual_bus.hub import Hub, read_hub_stats
 from virtual_bus.mit_server import CompiledMitServer
 
 from _cia402_rig import serving
@@ -46,8 +47,9 @@ def emulator(bus: can.BusABC) -> Emulator:
     return Emulator(build_plant(cfg.scenario), [eb], clock="realtime", period_s=1e-3)
 
 
-def noted(emu: Emulator, events: list[tuple[str, float, bytes, int]]) -> None:
-    """Note the Python way's frames, catch-ups and drive timers with their times (wrapping them)."""
+def noted(emu: Emulator, events: list[tuple[str, float, bytes, int]], tripped: threading.Event) -> None:
+    """Note the Python way's frames, catch-ups and drive timers with their times (wrapping them);
+    `tripped` is set once a watchdog tripped."""
     handle, idle, poll = emu.handle, emu._idle, emu.buses[0].group.poll
 
     def handle_noted(eb: EmulatedBus, msg: can.Message, now: float) -> None:
@@ -60,7 +62,10 @@ def noted(emu: Emulator, events: list[tuple[str, float, bytes, int]]) -> None:
 
     def poll_noted(now: float) -> float:
         events.append(("poll", now, b"", 0))
-        return poll(now)
+        due = poll(now)
+        if emu.buses[0].group.counters.watchdog_trips:
+            tripped.set()
+        return due
 
     emu.handle, emu._idle = handle_noted, idle_noted  # type: ignore[method-assign]
     emu.buses[0].group.poll = poll_noted  # type: ignore[method-assign]
@@ -77,7 +82,8 @@ def test_the_compiled_loop_answers_as_the_python_way_would(sock_dir: Path) -> No
             assert server is not None
             live._compiled_server = lambda: server  # type: ignore[method-assign]
             events: list[tuple[str, float, bytes, int]] = []
-            noted(live, events)
+            tripped = threading.Event()
+            noted(live, events, tripped)
             replies: list[bytes] = []
 
             def exchange(frames: list[can.Message]) -> None:
@@ -96,9 +102,18 @@ def test_the_compiled_loop_answers_as_the_python_way_would(sock_dir: Path) -> No
                         0.1 * np.sin(0.01 * k + j), 0.0, 30.0, 1.0, 0.5 * (j - 1), m.ranges)) for j, m in enumerate(motors)])
                     if k % 4 == 0:
                         time.sleep(1.5e-3)  # an idle gap: the arm catches up with the wall clock meanwhile
+                polls_while_commanded = sum(e[0] == "poll" for e in events)
+                # no command now: the watchdogs trip (the Python way: the compiled loop returns for it)
+                assert tripped.wait(WAIT), "no watchdog tripped without commands"
+            plant = {c["name"]: c for c in read_hub_stats(sock)["clients"]}["plant"]
         finally:
             dev.shutdown()
             host.shutdown()
+    # every answer went out with its ready time (the command's end: answer_delay_s 0)
+    assert plant["ready_stamped"] == plant["tx"] == len(replies)
+    # the compiled loop follows the watchdogs that the commands move on: Python polls them only
+    # before it first serves and when one trips, not every watchdog_s of the run
+    assert polls_while_commanded <= 3, f"{polls_while_commanded} polls while commanded"
     compiled = [e for e in server.trace() if e[0] == "frame"]
     assert len(compiled) > ROUNDS, f"the compiled loop answered only {len(compiled)} of {3 * ROUNDS} commands"
     assert any(e[0] == "catch_up" for e in server.trace())
@@ -122,3 +137,4 @@ def test_the_compiled_loop_answers_as_the_python_way_would(sock_dir: Path) -> No
     counters = [e.buses[0].group.counters for e in (live, replay)]
     assert counters[0].frames_tx == counters[1].frames_tx == len(replies)
     assert counters[0].rounds == counters[1].rounds == ROUNDS
+    assert counters[0].watchdog_trips == counters[1].watchdog_trips == len(motors)

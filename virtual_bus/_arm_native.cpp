@@ -364,7 +364,8 @@ PyMethodDef kMethods[] = {
     HIL_METHOD("predict", py_predict,
                "predict(model, q, v, tau, t0, span, out) -> finite: the arm span later, accelerations linear"),
     HIL_METHOD("mit_server", py_mit_server,
-               "mit_server(model, consts, state, fd, rx, substep_s, predict_max_s, catch_up_s, catch_up_max_s, trace) -> "
+               "mit_server(model, consts, state, fd, rx, substep_s, predict_max_s, catch_up_s, catch_up_max_s, trace, "
+               "answer_delay_s) -> "
                "capsule: the realtime MIT plant's compiled serving loop (see _mit_server.hpp)"),
     HIL_METHOD("mit_serve", py_mit_serve,
                "mit_serve(server, io) -> reason: serve plain commands and catch-ups until Python's turn"),
@@ -385,6 +386,7 @@ PyMODINIT_FUNC PyInit__arm_native() {
       {"IO_PLANT_T", IO_PLANT_T}, {"IO_DROPS", IO_DROPS}, {"IO_FRAMES", IO_FRAMES}, {"IO_FRAMES_TX", IO_FRAMES_TX},
       {"IO_TX_ERRORS", IO_TX_ERRORS}, {"IO_ROUNDS", IO_ROUNDS}, {"IO_LAST_RX", IO_LAST_RX},
       {"IO_LENGTH", IO_LENGTH}, {"IO_CATCH_UPS", IO_CATCH_UPS}, {"IO_TRACED", IO_TRACED},
+      {"IO_WATCHDOG_S", IO_WATCHDOG_S}, {"IO_WATCHDOG_IDLE_S", IO_WATCHDOG_IDLE_S},
       {"TRACE_FRAME", TRACE_FRAME}, {"TRACE_CATCH_UP", TRACE_CATCH_UP}, {"TRACE_FLUSH", TRACE_FLUSH},
       {"IO_SIZE", IO_SIZE}, {"SERVE_TIMER", SERVE_TIMER}, {"SERVE_DATAGRAM", SERVE_DATAGRAM},
       {"SERVE_NONFINITE", SERVE_NONFINITE}, {"MIT_NC", mit::NC}, {"MIT_NF", mit::NF}};

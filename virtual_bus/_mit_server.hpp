@@ -13,14 +13,19 @@
 // a scheduled event, a long catch-up) returns to Python, after integrating the spans, with the
 // datagram left in the receive buffer: the Python way handles it, on the same state.
 //
-//   mit_server(model, consts, state, fd, rx, substep_s, predict_max_s, catch_up_s, catch_up_max_s, trace) -> capsule
+//   mit_server(model, consts, state, fd, rx, substep_s, predict_max_s, catch_up_s, catch_up_max_s, trace,
+//              answer_delay_s) -> capsule
+//       answer_delay_s: None, or each reply goes out with its ready time (wire.TX_TRAILER): the
+//       command's end-of-frame stamp plus this (MitDeviceGroup.answer_delay_s);
 //       trace: None, or a float64 array k × 4 that gets a row per event, for tests to replay them
 //       the Python way: (TRACE_FRAME, wall time, the 8 data bytes as the third value's bits, CAN id),
 //       (TRACE_CATCH_UP, wall time, 0, 0), (TRACE_FLUSH, wall time, 0, 0): the spans integrated at a
 //       return.
 //   mit_serve(server, io) -> reason (SERVE_TIMER, SERVE_DATAGRAM, SERVE_NONFINITE)
 // io (float64, IO_SIZE + 2n): the scalars below, then the arm's q and dq; read on entry, the
-// arm, catch-up, seq and clock fields written back, the counters added to.
+// arm, catch-up, drives' due, seq and clock fields written back, the counters added to.
+// IO_WATCHDOG_S: the motors' command watchdog (<= 0: none, as in lockstep); IO_WATCHDOG_IDLE_S:
+// when MitDeviceGroup.poll looks again with no watchdog running.
 #pragma once
 
 #include <poll.h>
@@ -40,7 +45,7 @@ constexpr const char* kServerCapsule = "virtual_bus._arm_native.mit_server";
 // io scalars
 enum Io { IO_T0, IO_RETURN_BY, IO_DRIVES_DUE, IO_STOP_AT_T, IO_CATCH_UP_AT, IO_SEQ, IO_PLANT_T, IO_DROPS,
           IO_FRAMES, IO_FRAMES_TX, IO_TX_ERRORS, IO_ROUNDS, IO_LAST_RX, IO_LENGTH, IO_CATCH_UPS, IO_TRACED,
-          IO_SIZE };
+          IO_WATCHDOG_S, IO_WATCHDOG_IDLE_S, IO_SIZE };
 enum TraceEvent { TRACE_FRAME, TRACE_CATCH_UP, TRACE_FLUSH };
 enum Reason { SERVE_TIMER, SERVE_DATAGRAM, SERVE_NONFINITE };
 
@@ -69,13 +74,15 @@ struct MitServer {
   long n = 0;
   int fd = -1;
   double substep = 0.0, predict_max = 0.0, catch_up = 0.0, catch_up_max = 0.0;
+  bool stamps = false;  // replies carry their ready time: the command's stamp + answer_delay
+  double answer_delay = 0.0;
   std::vector<int> index = std::vector<int>(2048, -1);  // standard id -> motor
   // the spans answered from predictions and not integrated yet: end times and held torques
   std::vector<double> span_end;
   std::vector<Vector> span_tau;
   Vector q, v, held, q_pred, v_pred;
   double t = 0.0, t_pred = 0.0;  // the arm's integrated time; the last prediction's
-  std::uint8_t reply[mit::kCanfdMtu] = {};
+  std::uint8_t reply[mit::kCanfdMtu + 8] = {};  // the frame, then its ready time (f64)
 
   ~MitServer() {
     for (Py_buffer* view : {&consts_view, &state_view, &rx_view, &trace_view})
@@ -192,7 +199,14 @@ struct MitServer {
     note(io, TRACE_FRAME, now, rx + 8, can_id);
     predict_to(at);
     mit::apply_command(c(i), s(i), rx + 8, now);
-    const long reply_size = mit::write_reply(c(i), s(i), size == kRxCanfd, reply);
+    long reply_size = mit::write_reply(c(i), s(i), size == kRxCanfd, reply);
+    if (stamps) {  // HubBus.send_raw(..., ready_at=msg.timestamp + answer_delay_s)
+      double ready;
+      std::memcpy(&ready, rx + size - kTrailer, 8);
+      ready += answer_delay;
+      std::memcpy(reply + reply_size, &ready, 8);
+      reply_size += 8;
+    }
     io[send_reply(reply_size) ? IO_FRAMES_TX : IO_TX_ERRORS] += 1.0;
     io[IO_FRAMES] += 1.0;
     io[IO_LAST_RX] = now;
@@ -202,6 +216,24 @@ struct MitServer {
       if (!flush()) return TAKEN_NONFINITE;
     }
     return TAKEN;
+  }
+
+  // The drives' timers when due: MitDeviceGroup.poll where it trips nothing, i.e. the next
+  // watchdog due (a command moved it) into IO_DRIVES_DUE; false: a watchdog trips (Python's).
+  bool drives_due_at(double now, double* io) const {
+    const double watchdog = io[IO_WATCHDOG_S];
+    double next = INFINITY;
+    if (watchdog > 0.0) {
+      for (long i = 0; i < n; ++i) {
+        const double* row = s(i);
+        if (row[mit::MODE] == 0.0 || row[mit::TRIPPED] != 0.0) continue;
+        const double due = row[mit::LAST_CMD] + watchdog;
+        if (now >= due) return false;
+        next = due < next ? due : next;
+      }
+    }
+    io[IO_DRIVES_DUE] = next < INFINITY ? next : now + io[IO_WATCHDOG_IDLE_S];
+    return true;
   }
 
   // Emulator._idle's catch-up, when due; false: Python's to do (an event, a long span).
@@ -248,9 +280,9 @@ bool hold_view(PyObject* obj, Py_buffer& view, const char* name, Py_ssize_t byte
 }
 
 PyObject* py_mit_server(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
-  if (nargs != 10) {
+  if (nargs != 11) {
     PyErr_SetString(PyExc_TypeError, "mit_server(model, consts, state, fd, rx, substep_s, predict_max_s, "
-                                     "catch_up_s, catch_up_max_s, trace)");
+                                     "catch_up_s, catch_up_max_s, trace, answer_delay_s)");
     return nullptr;
   }
   Plant* plant = plant_of(args[0]);
@@ -278,6 +310,14 @@ PyObject* py_mit_server(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   if (!finite_number(args[5], "substep_s", sv.substep) || !finite_number(args[6], "predict_max_s", sv.predict_max) ||
       !finite_number(args[7], "catch_up_s", sv.catch_up) || !finite_number(args[8], "catch_up_max_s", sv.catch_up_max))
     return nullptr;
+  if (args[10] != Py_None) {
+    if (!finite_number(args[10], "answer_delay_s", sv.answer_delay)) return nullptr;
+    if (sv.answer_delay < 0.0) {
+      PyErr_Format(PyExc_ValueError, "answer_delay_s must be >= 0, got %g", sv.answer_delay);
+      return nullptr;
+    }
+    sv.stamps = true;
+  }
   if (!(sv.substep > 0.0) || sv.fd < 0) {
     PyErr_Format(PyExc_ValueError, "need substep_s > 0 and a socket, got %g, fd %d", sv.substep, sv.fd);
     return nullptr;
@@ -329,7 +369,7 @@ PyObject* py_mit_serve(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   for (;;) {
     double now = monotonic();
     if (now >= io[IO_CATCH_UP_AT] && !sv->catch_up_at(now, io, nonfinite)) break;
-    if (now >= io[IO_DRIVES_DUE] || now >= io[IO_RETURN_BY]) break;
+    if ((now >= io[IO_DRIVES_DUE] && !sv->drives_due_at(now, io)) || now >= io[IO_RETURN_BY]) break;
     const ssize_t size = recv(sv->fd, sv->rx, 256, MSG_DONTWAIT);
     if (size < 0 && (errno == EAGAIN || errno == EWOULDBLOCK)) {
       double until = io[IO_CATCH_UP_AT];

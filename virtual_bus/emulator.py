@@ -124,9 +124,6 @@ class Emulator(RunLoop):
                       for eb, ix in zip(self.buses, self._ix)]
         self._publish_state()
 
-    def stop(self) -> None:
-        self._stop.set()
-
     def device_time(self, wall: float) -> float:
         """The clock the emulated drives run on (watchdogs, heartbeats).
 

@@ -38,6 +38,7 @@ class RunLoop:
     stats: EmulatorStats
     _stop: threading.Event
     _drives_due: float  # when the drives' own timers are next due (set by _next_poll)
+    _serving: CompiledMitServer | None = None  # the compiled loop that run() serves with, if any
 
     if TYPE_CHECKING:  # the Emulator's, which this mixin drives
         def device_time(self, wall: float) -> float: ...
@@ -45,6 +46,13 @@ class RunLoop:
         def _next_poll(self, dev: float) -> float: ...
         def _idle(self, now: float) -> None: ...
         def _compiled_server(self) -> CompiledMitServer | None: ...
+
+    def stop(self) -> None:
+        """End run() (from a signal handler or another thread): the compiled loop returns at once."""
+        self._stop.set()
+        serving = self._serving
+        if serving is not None:
+            serving.request_return()
 
     def run(self) -> EmulatorStats:
         """Serve frames until stop(); one bus is read directly, several by select() on their
@@ -55,7 +63,7 @@ class RunLoop:
         if len(self.buses) == 1:
             eb = self.buses[0]
             pending = self._pending_on(self.buses)
-            server = self._compiled_server()
+            server = self._serving = self._compiled_server()
             while not self._stop.is_set():
                 if server is not None and server.ready():  # the steady state, compiled
                     try:

@@ -9,8 +9,9 @@ Emulator._handle_mit_realtime and MitDeviceGroup.handle answer it (same order, s
 arithmetic: tests/test_mit_server.py compares them frame by frame), and the catch-ups with no
 frames are integrated as Emulator._idle integrates them. It returns to Python, with the spans
 integrated, for anything else: another frame or a control message (left in HubBus's receive
-buffer: take_datagram), a drive timer, a scheduled fault or disturbance step in the span, a
-catch-up long enough to need AB4, and at least every RETURN_EVERY_S so that a stop is seen.
+buffer: take_datagram), a watchdog that trips (one that a command moved on is followed here, as
+MitDeviceGroup.poll follows it), a scheduled fault or disturbance step in the span, a catch-up
+long enough to need AB4, a stop (request_return), and at least every RETURN_EVERY_S.
 
 It serves only what it was written for; otherwise the emulator runs its Python way: one
 HubBus without filters, a realtime MIT emulator on one bus driving every joint, the compiled
@@ -26,13 +27,16 @@ import can
 import numpy as np
 
 from virtual_bus.errors import PlantError
+from virtual_bus.mit_device import DEFAULT_WATCHDOG_S
 from virtual_bus.mit_realtime import MIT_CATCH_UP_S, next_event_t
 
 if TYPE_CHECKING:
     from virtual_bus.emulator import Emulator
 
-#: the longest the compiled loop serves before Python looks at its stop flag
-RETURN_EVERY_S = 0.01
+#: the longest the compiled loop serves before Python looks at its stop flag, as a safety net:
+#: Emulator.stop() returns it at once (request_return), and so does a signal (SIGTERM). Each
+#: return costs the plant a cold Python wake-up, and a command that comes meanwhile waits for it
+RETURN_EVERY_S = 1.0
 
 #: what serve() found: nothing for Python but its timers, or this frame to handle the Python way
 TIMER = None
@@ -67,7 +71,7 @@ class CompiledMitServer:
         consts, state = group.compiled_arrays()
         trace = np.zeros((trace_rows, 4)) if trace_rows else None
         server = native.mit_server(model, consts, state, rx[0], rx[1], plant.substep_s, predict_max_s,
-                                   MIT_CATCH_UP_S, catch_up_ab4_periods * period_s, trace)
+                                   MIT_CATCH_UP_S, catch_up_ab4_periods * period_s, trace, group.answer_delay_s)
         return cls(emu, native, server, trace)
 
     def trace(self) -> list[tuple[str, float, bytes, int]]:
@@ -89,6 +93,10 @@ class CompiledMitServer:
                 and not (self._silencer is not None and self._silencer.silenced)
                 and bool(self._group.enabled().all()))
 
+    def request_return(self) -> None:
+        """Make serve() return as soon as it looks at its clock (another thread's stop)."""
+        self._io[self._native.IO_RETURN_BY] = 0.0
+
     def serve(self) -> can.Message | None:
         """Serve until Python's turn; returns TIMER (None) or the frame to handle the Python way.
 
@@ -101,6 +109,9 @@ class CompiledMitServer:
         io[native.IO_T0] = emu._t0
         io[native.IO_RETURN_BY] = time.monotonic() + RETURN_EVERY_S
         io[native.IO_DRIVES_DUE] = emu._drives_due
+        group = self._group  # MitDeviceGroup.poll's constants: the loop runs it where it trips nothing
+        io[native.IO_WATCHDOG_S] = group.watchdog_s if not group.lockstep else 0.0
+        io[native.IO_WATCHDOG_IDLE_S] = group.watchdog_s if group.watchdog_s > 0 else DEFAULT_WATCHDOG_S
         io[native.IO_STOP_AT_T] = next_event_t(plant, emu._faults)
         io[native.IO_CATCH_UP_AT] = emu._mit_catch_up_at
         io[native.IO_SEQ] = bus.rx_seq
@@ -109,6 +120,8 @@ class CompiledMitServer:
         io[base:base + n] = plant.q
         io[base + n:base + 2 * n] = plant.dq
         io[native.IO_DROPS:native.IO_CATCH_UPS + 1] = 0.0
+        if emu._stop.is_set():  # after IO_RETURN_BY was set: a stop() racing this entry is seen
+            io[native.IO_RETURN_BY] = 0.0
         reason = native.mit_serve(self._server, io)
         self._settle()
         if reason == native.SERVE_NONFINITE:
@@ -127,6 +140,7 @@ class CompiledMitServer:
         base = native.IO_SIZE
         emu.plant.reset(io[base:base + n], io[base + n:base + 2 * n], t=float(io[native.IO_PLANT_T]))
         emu._mit_catch_up_at = float(io[native.IO_CATCH_UP_AT])
+        emu._drives_due = float(io[native.IO_DRIVES_DUE])
         self._bus.note_received(int(io[native.IO_SEQ]), int(io[native.IO_DROPS]))
         frames, rounds = int(io[native.IO_FRAMES]), int(io[native.IO_ROUNDS])
         if frames:
