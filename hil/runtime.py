@@ -17,6 +17,7 @@ from hil.pacing import Pacer
 from hil.frames import FrameBuffer
 from hil.record import cycle_dtype
 from hil.stats import LatencyHistogram
+from hil.torque_out import TorqueOut
 from hil.softstart import blend
 from hil.supervisor import FLAG_HELD, FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, StaleHold, StopReason, \
     Supervisor, controller_step
@@ -93,19 +94,6 @@ class ControlLoop:
         self.soft_start_s = soft_start_s
         self._emcy_seen = 0
         self.remote = remote  # hil.remote.RemoteControl: authenticated commands, applied between cycles
-        # per bus (hil.buses.command_lag): 1 = the command computed in a cycle is sent as the
-        # next one opens, before its feedback is read, so the compute overlaps the wire and the
-        # frames leave on the deadline (MIT, overlapped schedule); 0 = sent right after the compute
-        lags = tuple(command_lag) or (0,) * len(self.buses)
-        if len(lags) != len(self.buses) or not set(lags) <= {0, 1}:
-            raise ValueError(f"command_lag: one 0 or 1 per bus ({len(self.buses)}), got {lags}")
-        for bus, lag in zip(self.buses, lags):  # its replies are due a cycle later only if it knows
-            ahead = getattr(bus, "commands_ahead", False)
-            if ahead != bool(lag):
-                raise ValueError(f"command_lag {lag} on bus {getattr(bus, 'name', '?')}, whose commands_ahead is "
-                                 f"{ahead}: the two must agree")
-        self._ahead = tuple(i for i, lag in enumerate(lags) if lag)  # sent before the compute
-        self._after = tuple(i for i, lag in enumerate(lags) if not lag)  # sent after it
         self.collect_window = collect_window
         # every bus can take its feedback before its SYNC (CiA 402, overlapped): compute first
         self._sync_last = bool(self.buses) and compute_lead > 0 and all(
@@ -126,6 +114,8 @@ class ControlLoop:
         self.tau_meas = np.full(n_joints, np.nan)
         self.tau_cmd = np.zeros(n_joints)
         self._parts = [(np.zeros(len(ix)), np.zeros(len(ix)), np.zeros(len(ix)), np.array(ix)) for ix in joint_map.indices]
+        #: when each bus's torque goes out: on the next deadline (lag 1), or after the compute
+        self.torque_out = TorqueOut(self.buses, [ix for *_, ix in self._parts], command_lag)
         self.record = np.zeros(1, dtype=cycle_dtype(n_joints))
 
     def request_stop(self) -> None:
@@ -229,14 +219,11 @@ class ControlLoop:
         missing = self._collect(self._io_deadline(LOCKSTEP_RETRY_WAIT_S, t_sync / 1e9))
         return missing, False, t_sync - t_f1, t_f1 - t_f0
 
-    def _send(self, tau: np.ndarray, which: tuple[int, ...]) -> None:
-        buses, parts = self.buses, self._parts
-        for i in which:
-            buses[i].send_torques(tau[parts[i][3]])
-
     def run(self, n_cycles: int | None) -> LoopResult:
         """Run until n_cycles (None: until stopped), a stop request or a supervisor stop."""
         res = LoopResult()
+        out = self.torque_out
+        out.reset()
         dt = self.pacer.period_ns / 1e9
         state = self.controller.initial_state()
         rec = self.record[0]
@@ -288,8 +275,8 @@ class ControlLoop:
                 t_sync = time.monotonic()
                 for bus in self.buses:
                     bus.begin_cycle()
-                if self._ahead:  # the previous cycle's command, on the deadline, before the feedback
-                    self._send(self.tau_cmd, self._ahead)
+                if out.ahead:  # the previous cycle's command, on the deadline, before the feedback
+                    out.on_deadline(self.tau_cmd)
                 missing = self._collect(self._io_deadline(wait_s, t_sync))
             missing_before = missing
             self._gather()
@@ -323,8 +310,7 @@ class ControlLoop:
             if reason is not StopReason.NONE or self.supervisor.reason is not StopReason.NONE:
                 self.tau_cmd[:] = 0.0
                 flags |= FLAG_STOPPING
-                if self._ahead:  # the zero command goes out now, not at the next cycle's start
-                    self._send(self.tau_cmd, self._ahead)
+                out.ahead_now(self.tau_cmd)  # the zero command goes out now, not on the next deadline
             t_c1 = time.monotonic_ns()
             if self._sync_last:  # what the compute took, held at its recent high: when it must start
                 self._compute_budget_ns = max(t_c1 - t_c0 + COMPUTE_MARGIN_NS,
@@ -335,8 +321,7 @@ class ControlLoop:
                 for bus in self.buses:
                     bus.begin_cycle()
                 res.computed_before_sync += 1
-            if self._after:
-                self._send(self.tau_cmd, self._after)
+            out.after_compute(self.tau_cmd)  # the lag-1 buses' frames encoded for the next deadline
             t_end = time.monotonic_ns()
             compute_ns = t_c1 - t_c0
             io_ns = (t_c0 - t_io0) + (t_end - t_c1) - waited_ns

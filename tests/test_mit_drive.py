@@ -156,6 +156,29 @@ def test_torque_clamped_and_nonfinite_counted(rig: Rig) -> None:
     rig.host.stop()
 
 
+def test_prepared_commands_are_the_ones_send_torques_sends(rig: Rig) -> None:
+    """commands_ahead: the loop encodes after its compute and only sends on the deadline."""
+    rig.host.start(WAIT)
+    tau = [5.0, -20.0, 100.0]
+    rig.cycle(tau)
+    direct = [bytes(m.data) for m, tx in rig.frames[-6:] if tx]
+    clamped = rig.host.counters.extra["torque_clamped"]
+    rig.host.begin_cycle()
+    rig.host.collect(time.monotonic() + WAIT)
+    rig.host.prepare_torques(tau)
+    assert sum(tx for _, tx in rig.frames[-3:]) == 0, "prepared is not sent"
+    rig.host.send_prepared()
+    rig.pump.wait_round()
+    assert [bytes(m.data) for m, tx in rig.frames[-3:] if tx] == direct
+    assert rig.host.counters.extra["torque_clamped"] == 2 * clamped == 2
+    with pytest.raises(DriveError, match="without prepare_torques"):
+        rig.host.send_prepared()  # each preparation is sent once
+    rig.host.prepare_torques(tau)
+    rig.host.stop()
+    with pytest.raises(DriveError, match="without prepare_torques"):
+        rig.host.send_prepared()  # stop() drops what was prepared
+
+
 def test_stop_zeroes_then_exits_and_is_idempotent(rig: Rig) -> None:
     rig.host.start(WAIT)
     rig.cycle([3.0, 3.0, 3.0])

@@ -361,13 +361,18 @@ def test_commands_ahead_a_lost_reply_is_written_off_and_the_order_holds(
 
 
 def test_a_loop_refuses_a_command_lag_its_bus_does_not_follow() -> None:
-    from hil.runtime import ControlLoop
+    """ControlLoop sends through a TorqueOut (hil/torque_out.py), which refuses the mismatch."""
+    from hil.torque_out import TorqueOut
 
-    bus = MitBus(can.Bus(interface="virtual", channel=f"mit-lag-{uuid.uuid4().hex}"),
-                 [MitMotor("j1", 1, AK80_9)], name="can7")
-    with pytest.raises(ValueError, match="can7"):
-        ControlLoop(buses=[bus], joint_map=None, controller=None, reference=None, supervisor=None, pacer=None,
-                    sink=None, frames=None, n_joints=1, collect_timeout_s=1.0, lockstep=False, command_lag=(1,))
+    raw = can.Bus(interface="virtual", channel=f"mit-lag-{uuid.uuid4().hex}")
+    try:
+        bus = MitBus(raw, [MitMotor("j1", 1, AK80_9)], name="can7")
+        with pytest.raises(ValueError, match="can7.*commands_ahead is False"):
+            TorqueOut([bus], [np.array([0])], (1,))
+        with pytest.raises(ValueError, match="one 0 or 1 per bus"):
+            TorqueOut([bus], [np.array([0])], (0, 1))
+    finally:
+        raw.shutdown()
 
 
 def test_commands_ahead_an_unsent_command_makes_the_next_cycles_feedback_stale(

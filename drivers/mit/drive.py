@@ -5,7 +5,8 @@ Cycle k, as the loop calls it: ``begin_cycle()`` (MIT has no SYNC), ``collect(de
 (one command per motor; each motor applies it on receipt and answers at once). With
 ``commands_ahead`` (the overlapped schedule) a cycle sends its commands right after
 ``begin_cycle``, before its collect, and their replies are due at the next cycle's collect: the
-commands leave on the deadline whenever the last replies come (drivers.mit.accounting).
+commands leave on the deadline whenever the last replies come (drivers.mit.accounting), encoded
+after the last compute (``prepare_torques``, then ``send_prepared`` on the deadline).
 
 One-period state delay: a motor answers a command with the state it had when the command
 arrived, and the host reads that answer at the next cycle. So the state used at cycle k is
@@ -43,7 +44,7 @@ from drivers.mit.codec import (
     reply_error_text,
     special_frame,
 )
-from drivers.mit.host_tables import joint_tables, reply_routes, torque_templates
+from drivers.mit.host_tables import joint_tables, reply_routes, torque_command, torque_templates
 from drivers.mit.models import MitMotor
 
 __all__ = ["MitBus", "MitMotor", "DEFAULT_START_TIMEOUT", "CYCLIC_SEND_TIMEOUT", "LOST_AFTER", "LOST_AFTER_S"]
@@ -116,6 +117,9 @@ class MitBus:
         # Per motor: the pure-torque command template and its torque encoder; reply code ->
         # joint-side value tables (drivers.mit.host_tables: bit-identical to the codec).
         self._tx = torque_templates(self.motors)
+        # the next commands, encoded (prepare_torques), their joint-side torques, and whether unsent
+        self._prepared: list[can.Message | None] = [None] * n
+        self._prepared_cmd, self._armed = [0.0] * n, False
         self._rx = [joint_tables(m) for m in self.motors]
         for key in ("torque_clamped", "torque_nonfinite", "tx_errors", "late_replies", "replies_written_off"):
             self.counters.extra.setdefault(key, 0)
@@ -129,6 +133,12 @@ class MitBus:
                            is_fd=self.fd, bitrate_switch=self.fd)
 
     def _send(self, msg: can.Message, *, cyclic: bool) -> bool:
+        if sent := self._put(msg, cyclic=cyclic):
+            self._sent(msg)
+        return sent
+
+    def _put(self, msg: can.Message, *, cyclic: bool) -> bool:
+        """msg on the bus, stamped with when (as recorded); False: a cyclic send refused (counted)."""
         try:
             self._bus.send(msg, timeout=self.send_timeout if cyclic else None)
         except can.CanError as err:
@@ -136,10 +146,13 @@ class MitBus:
                 raise DriveError(f"MitBus {self.name}: send to id 0x{msg.arbitration_id:03X} failed: {err}") from err
             self.counters.extra["tx_errors"] += 1
             return False
+        msg.timestamp = time.time()
+        return True
+
+    def _sent(self, msg: can.Message) -> None:
         self.counters.frames_tx += 1
         if self._sink is not None:
             self._sink(msg, True)
-        return True
 
     def _on_frame(self, msg: can.Message) -> None:
         """Account for and decode one received frame; never raises for bad frames.
@@ -315,37 +328,48 @@ class MitBus:
 
         :raises DriveError: not started, or wrong number of torques.
         """
+        self.prepare_torques(torque)
+        self.send_prepared()
+
+    def prepare_torques(self, torque: Sequence[float] | np.ndarray) -> None:
+        """send_torques up to the wire, for send_prepared(): the loop prepares after its compute so
+        that the deadline only sends (hil/torque_out.py). :raises DriveError: as send_torques."""
         if not self._active:
             raise DriveError(f"MitBus {self.name}: send_torques before start() or after stop()")
         if len(torque) != len(self.motors):
             raise DriveError(f"MitBus {self.name}: {len(torque)} torques for {len(self.motors)} motors")
         extra = self.counters.extra
-        isfinite = math.isfinite
-        fd = self.fd
-        replies = self._replies
+        frames, cmd = self._prepared, self._prepared_cmd
+        for i, m in enumerate(self.motors):
+            tau = float(torque[i])
+            if not math.isfinite(tau):
+                extra["torque_nonfinite"] += 1
+                tau = 0.0
+            wanted = m.motor_torque(tau)
+            data, t = torque_command(self._tx[i], wanted)
+            if t != wanted:
+                extra["torque_clamped"] += 1
+            cmd[i] = t * self._to_joint[i]
+            frames[i] = self._message(m, data)
+        self._armed = True
+
+    def send_prepared(self) -> None:
+        """The prepared commands back to back on the wire, then their accounting.
+        :raises DriveError: nothing prepared since the last send (each is sent once)."""
+        if not self._armed:
+            raise DriveError(f"MitBus {self.name}: send_prepared without prepare_torques")
+        self._armed = False
         self._sent_at = time.monotonic()
         if not self.commands_ahead:
             self._due_sent_at = self._sent_at
+        frames = self._prepared
+        sent = [self._put(msg, cyclic=True) for msg in frames]
+        self._cmd[:] = self._prepared_cmd
+        replies = self._replies
         replies.begin_commands()
-        send = self._send
-        Message = can.Message
-        for i, m in enumerate(self.motors):
-            tau = float(torque[i])
-            if not isfinite(tau):
-                extra["torque_nonfinite"] += 1
-                tau = 0.0
-            t = m.motor_torque(tau)
-            head, nibble, enc, t_min, t_max = self._tx[i]
-            if t < t_min:
-                t = t_min
-                extra["torque_clamped"] += 1
-            elif t > t_max:
-                t = t_max
-                extra["torque_clamped"] += 1
-            code = enc.encode(t)  # float_to_uint(t, t_min, t_max, T_BITS)
-            self._cmd[i] = t * self._to_joint[i]
-            if send(Message(arbitration_id=m.motor_id, data=head + bytes((nibble | (code >> 8), code & 0xFF)),
-                            is_extended_id=False, is_fd=fd, bitrate_switch=fd), cyclic=True):
+        for i, msg in enumerate(frames):
+            if sent[i]:
+                self._sent(msg)
                 replies.sent(i)
             else:  # not on the wire: no answer to wait for, but next cycle's feedback is stale
                 replies.not_sent(i)
@@ -362,7 +386,7 @@ class MitBus:
         if not self._engaged:
             return
         self._engaged = False
-        self._active = False
+        self._active = self._armed = False
         failures: list[str] = []
         for m, st in zip(self.motors, self._status):
             zero = self._message(m, encode_command(0.0, 0.0, 0.0, 0.0, 0.0, m.ranges))

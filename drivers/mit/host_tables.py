@@ -12,7 +12,7 @@ from drivers.errors import DriveError
 from drivers.mit.codec import FieldCodec, ReplyFlavour, encode_command, prepare
 from drivers.mit.models import MitMotor
 
-__all__ = ["JointTables", "TorqueTemplate", "joint_tables", "reply_routes", "torque_templates"]
+__all__ = ["JointTables", "TorqueTemplate", "joint_tables", "reply_routes", "torque_command", "torque_templates"]
 
 #: (position, velocity, torque) joint-side values indexed by reply code.
 JointTables = tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]
@@ -53,6 +53,15 @@ def torque_templates(motors: Sequence[MitMotor]) -> list[TorqueTemplate]:
     templates = [encode_command(0.0, 0.0, 0.0, 0.0, m.ranges.t_min, m.ranges) for m in motors]
     return [(tpl[:6], tpl[6] & 0xF0, prepare(m.ranges).t.with_thresholds(), m.ranges.t_min, m.ranges.t_max)
             for tpl, m in zip(templates, motors)]
+
+
+def torque_command(template: TorqueTemplate, t: float) -> tuple[bytes, float]:
+    """The command bytes for a finite motor-side torque `t` from its motor's template, and `t`
+    as sent: clamped to the T range (float_to_uint's own clamp, made visible to count it)."""
+    head, nibble, enc, t_min, t_max = template
+    t = t_min if t < t_min else t_max if t > t_max else t
+    code = enc.encode(t)  # float_to_uint(t, t_min, t_max, T_BITS)
+    return head + bytes((nibble | (code >> 8), code & 0xFF)), t
 
 
 _JOINT_TABLES: dict[tuple[object, ...], JointTables] = {}
