@@ -32,7 +32,7 @@ class BenchError(HilError):
 # --- the machine --------------------------------------------------------------------------
 
 def machine_info() -> dict[str, Any]:
-    """Where the numbers came from: CPUs, model, kernel (and whether it is PREEMPT_RT), load."""
+    """Where the numbers came from: CPUs, model, kernel (PREEMPT_RT? its boot preemption model), load."""
     model = ""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -47,6 +47,9 @@ def machine_info() -> dict[str, Any]:
     return {
         "nproc": os.cpu_count(), "cpu_model": model, "kernel": uname.release, "kernel_version": uname.version,
         "preempt_rt": preempt, "isolcpus": next((w for w in cmdline.split() if w.startswith("isolcpus")), None),
+        # a PREEMPT_DYNAMIC kernel's model is chosen at boot: "preempt=none" lets a SCHED_FIFO
+        # wake-up wait for whatever kernel code runs on its CPU to reach a scheduling point
+        "preempt_boot": next((w.split("=", 1)[1] for w in cmdline.split() if w.startswith("preempt=")), None),
         "loadavg": list(os.getloadavg()), "python": platform.python_version(),
         "hypervisor": "hypervisor" in _read("/proc/cpuinfo"),
     }
