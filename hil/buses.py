@@ -133,7 +133,7 @@ def device_group(group: BusGroup, bus: can.BusABC, *, lockstep: bool, answer_del
     if group.protocol == "cia402":
         from virtual_bus.cia402_device import Cia402DeviceGroup
 
-        return Cia402DeviceGroup(bus, cia402_joints(group))
+        return Cia402DeviceGroup(bus, cia402_joints(group), answer_delay_s=answer_delay_s)
     from drivers.mit.codec import ReplyFlavour
     from virtual_bus.mit_device import MitDeviceGroup
 

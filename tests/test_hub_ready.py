@@ -168,3 +168,29 @@ def test_a_negative_turnaround_is_refused() -> None:
             MitDeviceGroup(bus, [MitMotor("j1", 1, model("AK80-9").ranges)], answer_delay_s=-1e-6)
     finally:
         bus.shutdown()
+
+
+def test_emulated_cia402_drives_answer_a_sync_their_turnaround_after_it(sock: str, buses: list[HubBus]) -> None:
+    from hil.buses import cia402_joints, group_joints
+    from hil.config import load_config
+    from tests.conftest import CONFIGS
+    from virtual_bus.cia402_device import Cia402DeviceGroup
+
+    joints = cia402_joints(group_joints(load_config(CONFIGS / "arm3dof.toml"))[0])
+    delay = 60e-6
+    with Hub(sock, bitrate=BITRATE):
+        host, dev = open_bus(buses, sock, name="host"), open_bus(buses, sock, name="plant")
+        group = Cia402DeviceGroup(dev, joints, answer_delay_s=delay)
+        host.send(can.Message(arbitration_id=0x000, data=bytes((0x01, 0)), is_extended_id=False))  # NMT start all
+        group.handle(recv_n(dev, 1)[0], time.monotonic())
+        assert {m.arbitration_id for m in recv_n(host, len(joints))} == {0x700 + j.node_id for j in joints}  # operational
+        host.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        sync = recv_n(dev, 1)[0]
+        group.on_sync(time.monotonic(), None, b"", sync.timestamp)
+        tpdos = recv_n(host, len(joints))
+        stats = {c["name"]: c for c in read_hub_stats(sock)["clients"]}["plant"]
+    assert [m.arbitration_id for m in tpdos] == [0x180 + j.node_id for j in joints]
+    # the first ready its turnaround after the SYNC, the others back to back behind it
+    ends = [sync.timestamp + delay + (k + 1) * timing.frame_duration_s(tpdos[0], BITRATE) for k in range(len(joints))]
+    assert [m.timestamp for m in tpdos] == pytest.approx(ends, abs=EPOCH_RESOLUTION)
+    assert stats["ready_stamped"] == len(joints)  # the TPDOs; heartbeats carry none

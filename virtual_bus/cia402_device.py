@@ -65,11 +65,16 @@ class Cia402DeviceGroup:
     The caller receives every frame from `bus` and routes it: `is_sync(msg)` -> `on_sync`,
     everything else -> `handle` (SYNC frames given to `handle` are ignored). Replies (SDO,
     TPDOs, EMCY, heartbeats) go out on `bus`. `now` is the caller's clock in seconds.
+    On a bus that takes ready times (HubBus.takes_ready_at) a SYNC's TPDOs are ready
+    `answer_delay_s` after the SYNC's end (the firmware's turnaround), not when this process woke.
     """
 
     def __init__(
-        self, bus: can.BusABC, joints: Sequence[Cia402Joint], *, eds_path: str | None = None
+        self, bus: can.BusABC, joints: Sequence[Cia402Joint], *, eds_path: str | None = None,
+        answer_delay_s: float = 0.0,
     ) -> None:
+        if not (math.isfinite(answer_delay_s) and answer_delay_s >= 0.0):
+            raise DriveError(f"Cia402DeviceGroup: answer_delay_s must be finite and >= 0, got {answer_delay_s!r}")
         joints = tuple(joints)
         check_joints(joints)
         self._bus = bus
@@ -84,17 +89,19 @@ class Cia402DeviceGroup:
         self._routes_valid = False
         self._closed = False
         self._send_lock = self._network.send_lock
+        #: added to a SYNC's timestamp for its TPDOs' ready time; None: the bus takes none
+        self.answer_delay_s: float | None = answer_delay_s if getattr(bus, "takes_ready_at", False) is True else None
 
     @property
     def joint_names(self) -> tuple[str, ...]:
         return tuple(d.joint.name for d in self._drives)
 
-    def _send(self, can_id: int, data: bytes) -> None:
+    def _send(self, can_id: int, data: bytes, ready_at: float | None = None) -> None:
         """A frame the drives produce themselves (TPDO, heartbeat): what canopen's
         Network.send_message does for an 11-bit id, without its per-frame checks (no Notifier)."""
         msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
         with self._send_lock:
-            self._bus.send(msg)
+            self._bus.send(msg) if ready_at is None else self._bus.send(msg, ready_at=ready_at)
 
     def _invalidate_routes(self) -> None:
         self._routes_valid = False
@@ -163,9 +170,10 @@ class Cia402DeviceGroup:
                 drive.after_nmt(frame.command, before[drive], now)
         self._routes_valid = False
 
-    def on_sync(self, now: float, sampled: Callable[[], None] | None = None, data: bytes = b"") -> None:
+    def on_sync(self, now: float, sampled: Callable[[], None] | None = None, data: bytes = b"",
+                stamp: float | None = None) -> None:
         """Send the TPDOs sampled from set_state's state, then apply the latched RPDOs; `data`
-        is the SYNC's payload (its counter, if it has one).
+        is the SYNC's payload (its counter, if it has one), `stamp` its end-of-frame timestamp.
 
         Every drive's TPDOs go out first (in drive order, as before), then every drive applies
         its latched RPDOs: a drive's TPDOs never depend on another drive, so the frames and the
@@ -185,8 +193,9 @@ class Cia402DeviceGroup:
         counter = data[0] if len(data) == 1 else None
         synced = [drive for drive in self._drives if drive.sample_tpdos(lambda i, d: pending.append((i, d)), counter)]
         pending.sort(key=_by_id)
+        ready = None if stamp is None or self.answer_delay_s is None else stamp + self.answer_delay_s
         for can_id, payload in pending:
-            self._send(can_id, payload)
+            self._send(can_id, payload, ready)
         if sampled is not None:
             sampled()
         for drive in synced:

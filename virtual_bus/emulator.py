@@ -255,7 +255,7 @@ class Emulator(RunLoop):
         if self.on_trigger is not None:
             self.on_trigger(self.plant.t)
 
-    def _answer_then_integrate(self, eb: EmulatedBus, now: float, data: bytes = b"") -> None:
+    def _answer_then_integrate(self, eb: EmulatedBus, now: float, data: bytes = b"", stamp: float | None = None) -> None:
         """Realtime SYNC: the drives answer at once with the arm as integrated so far (a drive
         samples in microseconds; a plant step takes longer), unless that is further behind than
         :data:`SYNC_ANSWER_MAX_LAG_PERIODS` (then the arm catches up first). Once every SYNC bus
@@ -276,7 +276,7 @@ class Emulator(RunLoop):
             if lag > SYNC_ANSWER_MAX_LAG_PERIODS * self.period_s:
                 self._move(lag)
                 self._publish_state()
-        eb.group.on_sync(self.device_time(now), self._hold[key], data)
+        eb.group.on_sync(self.device_time(now), self._hold[key], data, stamp)
         self._answered.add(key)
         if len(self._answered) == len(self._sync_buses):
             self._integrate_cycle()
@@ -306,11 +306,11 @@ class Emulator(RunLoop):
             # only make their drives sample the (already advanced) arm
             data = bytes(msg.data)
             if self._predict and self._released:
-                self._answer_then_integrate(eb, now, data)
+                self._answer_then_integrate(eb, now, data, msg.timestamp)
                 return
             if eb is self._primary:
                 self._trigger(now)
-            eb.group.on_sync(self.device_time(now), None, data)
+            eb.group.on_sync(self.device_time(now), None, data, msg.timestamp)
             return
         if self._mit_realtime:
             # MIT motors apply a command on receipt and answer with the arm as it is now.

@@ -24,8 +24,8 @@ class EmulatedBus:
 
     bus: can.BusABC
     # Cia402DeviceGroup | MitDeviceGroup: handle, is_sync, torques, set_state, enabled, last_commands,
-    # on_sync, poll, close (a group whose is_sync is ever true takes on_sync(now, sampled, data):
-    # `sampled()` once its TPDOs are out, data the SYNC's payload)
+    # on_sync, poll, close (a group whose is_sync is ever true takes on_sync(now, sampled, data,
+    # stamp): `sampled()` once its TPDOs are out, data the SYNC's payload, stamp its timestamp)
     group: Any
     indices: tuple[int, ...]
     silencer: "SilenceableBus | None" = None  # what the group sends through, to make drives go silent
