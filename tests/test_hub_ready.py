@@ -32,73 +32,67 @@ EPOCH_RESOLUTION = 1e-6  # epoch seconds in a double: ~0.24 µs, and two of them
 
 
 @pytest.fixture
-def sock(tmp_path: Path) -> str:
-    return str(tmp_path / "h.sock")
-
-
-@pytest.fixture
 def buses() -> Iterator[list[HubBus]]:
     yield from hub_clients()
 
 
-def request_answer(sock: str, buses: list[HubBus], ready_after: float | None) -> tuple[can.Message, can.Message, dict]:
+def request_answer(sock: str, buses: list[HubBus], ready_after: float | None
+                   ) -> tuple[can.Message, can.Message, dict, float, float]:
     """A requests, B answers (with a ready time `ready_after` the request's end, or none), and a
-    monitor sees both; returns the monitor's request and answer, and B's hub stats."""
+    monitor sees both; returns the monitor's request and answer, B's hub stats, and the wall
+    time just before B's send and just after the monitor had the answer."""
     a, b, mon = (open_bus(buses, sock, name=n) for n in ("a", "b", "monitor"))
     a.send(std(0x100))
     request = recv_n(b, 1)[0]
+    sent_at = time.time()
     if ready_after is None:
         b.send(std(0x101))
     else:
         b.send(std(0x101), ready_at=request.timestamp + ready_after)
     seen = recv_n(mon, 2)
+    received_at = time.time()
     stats = {c["name"]: c for c in read_hub_stats(sock)["clients"]}
-    return seen[0], seen[1], stats["b"]
+    return seen[0], seen[1], stats["b"], sent_at, received_at
 
 
-def test_an_answer_starts_when_its_sender_had_it_ready(sock: str, buses: list[HubBus]) -> None:
+def test_an_answer_starts_when_its_sender_had_it_ready(sock_dir: Path, buses: list[HubBus]) -> None:
+    sock = str(sock_dir / "h.sock")
     with Hub(sock, bitrate=BITRATE):
-        request, answer, b = request_answer(sock, buses, 100e-6)
+        request, answer, b, _, _ = request_answer(sock, buses, 100e-6)
     frame_time = timing.frame_duration_s(answer, BITRATE)
     assert answer.timestamp - request.timestamp == pytest.approx(100e-6 + frame_time, abs=EPOCH_RESOLUTION)
     assert (b["ready_stamped"], b["ready_late"]) == (1, 0)
 
 
-def test_without_a_ready_time_the_answer_waits_for_its_sender(sock: str, buses: list[HubBus]) -> None:
+def test_without_a_ready_time_the_answer_waits_for_its_sender(sock_dir: Path, buses: list[HubBus]) -> None:
+    sock = str(sock_dir / "h.sock")
     with Hub(sock, bitrate=BITRATE):
-        request, answer, b = request_answer(sock, buses, None)
+        request, answer, b, _, _ = request_answer(sock, buses, None)
     frame_time = timing.frame_duration_s(answer, BITRATE)
     # a thread's turnaround is at least a wake-up and two system calls: never zero
     assert answer.timestamp - request.timestamp > frame_time + 1e-6
     assert (b["ready_stamped"], b["ready_late"]) == (0, 0)
 
 
-def test_a_ready_time_is_believed_only_a_frame_time_back(sock: str, buses: list[HubBus]) -> None:
+def test_a_ready_time_is_believed_only_a_frame_time_back(sock_dir: Path, buses: list[HubBus]) -> None:
+    sock = str(sock_dir / "h.sock")
     with Hub(sock, bitrate=BITRATE):
-        a, b, mon = (open_bus(buses, sock, name=n) for n in ("a", "b", "monitor"))
-        a.send(std(0x100))
-        request = recv_n(b, 1)[0]
-        sent_after = time.time()
-        b.send(std(0x101), ready_at=request.timestamp - 1.0)  # before the request even began
-        answer = recv_n(mon, 2)[1]
-        stats = {c["name"]: c for c in read_hub_stats(sock)["clients"]}["b"]
+        _, answer, b, sent_at, _ = request_answer(sock, buses, -1.0)  # before the request even began
     # started at the latest a frame time before the hub had it: delivered no earlier than then
-    assert answer.timestamp >= sent_after - EPOCH_RESOLUTION
-    assert (stats["ready_stamped"], stats["ready_late"]) == (1, 1)
+    assert answer.timestamp >= sent_at - EPOCH_RESOLUTION
+    assert (b["ready_stamped"], b["ready_late"]) == (1, 1)
 
 
-def test_a_ready_time_ahead_of_the_frame_is_its_arrival(sock: str, buses: list[HubBus]) -> None:
+def test_a_ready_time_ahead_of_the_frame_is_its_arrival(sock_dir: Path, buses: list[HubBus]) -> None:
+    sock = str(sock_dir / "h.sock")
     with Hub(sock, bitrate=BITRATE):
-        a, b, mon = (open_bus(buses, sock, name=n) for n in ("a", "b", "monitor"))
-        a.send(std(0x100))
-        request = recv_n(b, 1)[0]
-        b.send(std(0x101), ready_at=request.timestamp + 3600.0)  # no launch times: not held back
-        answer = recv_n(mon, 2)[1]
-        received = time.time()
-    assert answer.timestamp <= received + EPOCH_RESOLUTION
+        _, answer, b, _, received_at = request_answer(sock, buses, 3600.0)  # no launch times: not held back
+    assert answer.timestamp <= received_at + EPOCH_RESOLUTION
+    assert (b["ready_stamped"], b["ready_late"]) == (1, 0)
 
 
-def test_a_non_finite_ready_time_is_a_malformed_frame(sock: str, buses: list[HubBus]) -> None:
+def test_a_non_finite_ready_time_is_a_malformed_frame(sock_dir: Path, buses: list[HubBus]) -> None:
+    sock = str(sock_dir / "h.sock")
     with Hub(sock, bitrate=1_000_000) as hub:
         mon = open_bus(buses, sock, name="monitor")
         raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -117,9 +111,10 @@ def test_a_non_finite_ready_time_is_a_malformed_frame(sock: str, buses: list[Hub
     assert stats["malformed"] == 3 and stats["frames"] == 1
 
 
-def test_virtual_timing_ignores_ready_times(sock: str, buses: list[HubBus]) -> None:
+def test_virtual_timing_ignores_ready_times(sock_dir: Path, buses: list[HubBus]) -> None:
+    sock = str(sock_dir / "h.sock")
     with Hub(sock, timing="virtual"):
-        request, answer, b = request_answer(sock, buses, 100e-6)
+        request, answer, b, _, _ = request_answer(sock, buses, 100e-6)
     frame_time = timing.frame_duration_s(answer, 1_000_000)
     # the bus clock advances only by occupancy: the answer follows the request's end at once
     assert answer.timestamp - request.timestamp == pytest.approx(frame_time, abs=1e-9)
@@ -134,8 +129,9 @@ def test_control_messages_never_take_the_size_of_a_stamped_frame() -> None:
 
 @pytest.mark.parametrize("native", [False, pytest.param(True, marks=pytest.mark.skipif(
     not mit_rows.built(), reason="virtual_bus._mit_native is not built"))])
-def test_emulated_mit_motors_answer_their_turnaround_after_the_command(sock: str, buses: list[HubBus],
+def test_emulated_mit_motors_answer_their_turnaround_after_the_command(sock_dir: Path, buses: list[HubBus],
                                                                        native: bool) -> None:
+    sock = str(sock_dir / "h.sock")
     motor = MitMotor("j1", 1, model("AK80-9").ranges)
     delay = 40e-6
     with Hub(sock, bitrate=BITRATE):
@@ -170,7 +166,8 @@ def test_a_negative_turnaround_is_refused() -> None:
         bus.shutdown()
 
 
-def test_emulated_cia402_drives_answer_a_sync_their_turnaround_after_it(sock: str, buses: list[HubBus]) -> None:
+def test_emulated_cia402_drives_answer_a_sync_their_turnaround_after_it(sock_dir: Path, buses: list[HubBus]) -> None:
+    sock = str(sock_dir / "h.sock")
     from hil.buses import cia402_joints, group_joints
     from hil.config import load_config
     from tests.conftest import CONFIGS
