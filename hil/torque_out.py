@@ -3,9 +3,9 @@
 Lag 1 (MIT, overlapped schedule): the command computed in a cycle goes out as the next cycle
 opens, on its deadline, before the replies to the last one are read, so the compute overlaps
 the wire. The frames are encoded right after the compute (MitBus.prepare_torques), so that the
-deadline only sends them: the wire's chain starts with the first send, and the encoding took
-~20 µs a cycle of it in Python on this machine. Lag 0 (CiA 402, or sequential): sent right
-after the compute.
+deadline only sends them: the commands reach the wire ~20 µs sooner on this machine (the Python
+encode no longer sits between the deadline and the first send) and the deadline's work is the
+sends alone. Lag 0 (CiA 402, or sequential): sent right after the compute.
 """
 from __future__ import annotations
 
