@@ -62,6 +62,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
     bus = dict(summary["bus"])
     hub_loads = []
     hub_faults: dict[str, dict[str, int]] = {}
+    answers: dict[str, dict[str, int]] = {}  # frames sent with a ready time (the emulated drives')
     for b in cfg.buses:
         hub_stats = out / f"hub-{b.name}.json"
         if hub_stats.exists():
@@ -70,6 +71,10 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
                 hub_faults[b.name] = dict(stats.get("faults", {}))
             if "load" in stats and stats.get("timing") == "realtime":  # a virtual clock is always busy
                 hub_loads.append(stats["load"])
+                stamped = sum(c.get("ready_stamped", 0) for c in stats.get("clients", ()))
+                if stamped:
+                    answers[b.name] = {"stamped": stamped,
+                                       "late": sum(c.get("ready_late", 0) for c in stats.get("clients", ()))}
     return {
         "robot": cfg.robot,
         "scenario": cfg.scenario.name,
@@ -83,7 +88,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
            "computed_before_sync": loop.get("computed_before_sync", 0)},
         "bus": {"load": bus["load"], "loads": bus.get("loads"), "frames_tx": bus["frames_tx"], "frames_rx": bus["frames_rx"],
                 "hub_load": hub_loads or None, "counters": bus.get("counters"),
-                "injected": hub_faults or None},
+                "injected": hub_faults or None, "answers": answers or None},
         "stalls": stalls,
         "recording": recording,
         "recording_parts": rec.parts if rec is not None else [],
@@ -119,6 +124,10 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
         if (hint := quota_hint(stalls)) is not None:
             console.print(f"       {hint}")
     console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
+    for name, a in (bus.get("answers") or {}).items():
+        if a["late"]:  # the plant process woke up later than a frame time after the request
+            console.print(f"       {name}: {a['late']} of {a['stamped']} emulated answers came later than their "
+                          "modelled turnaround (the plant emulator was late: a loaded host)")
     plant = result.get("plant") or {}
     if "plant_backend" in plant:  # the emulated arm's integration (absent on real drives)
         console.print(f"plant  {plant['integrator'].upper()} at {plant['substep_s'] * 1e3:g} ms on its "

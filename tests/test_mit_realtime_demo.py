@@ -93,6 +93,8 @@ def test_mit_realtime_late_replies_cost_held_cycles_not_delay(tmp_path: Path) ->
     path.write_text(text.replace('scenario = "scenarios/', f'scenario = "{CONFIGS}/scenarios/', 1))
     result = demo(tmp_path, path, 3.0, "--fault", "delay:0.003,0.004", "--fault", "seed:7", clock="realtime")
     assert result["bus"]["injected"]["can0"]["delay_spikes"] > 0, result["bus"]["injected"]
+    answers = result["bus"]["answers"]["can0"]  # every reply went out with its ready time
+    assert answers["stamped"] >= result["bus"]["frames_rx"] > 0 and 0 <= answers["late"] <= answers["stamped"]
     assert result["loop"]["missing_frames"] > 0  # the spikes did make replies late
     # a late reply may make a cycle's feedback the answer to the command before last (the answer
     # to the last one had not come by the deadline); older only now and then, never for good.
