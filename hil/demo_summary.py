@@ -125,9 +125,10 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
             console.print(f"       {hint}")
     console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
     for name, a in (bus.get("answers") or {}).items():
-        if a["late"]:  # the plant process woke up later than a frame time after the request
-            console.print(f"       {name}: {a['late']} of {a['stamped']} emulated answers came later than their "
-                          "modelled turnaround (the plant emulator was late: a loaded host)")
+        if a["late"]:  # sent more than a frame time after their modelled ready time
+            console.print(f"       {name}: {a['late']} of {a['stamped']} emulated answers reached the hub more than "
+                          "a frame time after their modelled turnaround: there the plant emulator's own latency "
+                          "set their place on the wire")
     plant = result.get("plant") or {}
     if "plant_backend" in plant:  # the emulated arm's integration (absent on real drives)
         console.print(f"plant  {plant['integrator'].upper()} at {plant['substep_s'] * 1e3:g} ms on its "
