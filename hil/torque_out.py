@@ -29,7 +29,10 @@ class TorqueOut:
         self.buses, self.index = tuple(buses), tuple(index)
         self.ahead = tuple(i for i, lag in enumerate(lags) if lag)  # sent on the next deadline
         self.after = tuple(i for i, lag in enumerate(lags) if not lag)  # sent right after the compute
-        self._armed = False  # the ahead buses hold their next commands, encoded
+        #: per ahead bus: whether it can hold its next commands encoded (MitBus.prepare_torques)
+        self._prepares = tuple(hasattr(self.buses[i], "prepare_torques") and hasattr(self.buses[i], "send_prepared")
+                               for i in self.ahead)
+        self._armed = False  # the ahead buses that prepare hold their next commands, encoded
 
     def reset(self) -> None:
         """A new run: nothing prepared yet (the first deadline encodes and sends)."""
@@ -38,22 +41,20 @@ class TorqueOut:
     def on_deadline(self, tau: np.ndarray) -> None:
         """The ahead buses' commands: the ones prepared after the last compute; encoded here by a
         bus that cannot prepare them, and at the first deadline."""
-        for i in self.ahead:
-            bus = self.buses[i]
-            if self._armed and hasattr(bus, "send_prepared"):
-                bus.send_prepared()
+        for i, prepares in zip(self.ahead, self._prepares):
+            if self._armed and prepares:
+                self.buses[i].send_prepared()
             else:
-                bus.send_torques(tau[self.index[i]])
+                self.buses[i].send_torques(tau[self.index[i]])
         self._armed = False
 
     def after_compute(self, tau: np.ndarray) -> None:
         """The other buses' commands go out; the ahead buses' are encoded for the next deadline."""
         for i in self.after:
             self.buses[i].send_torques(tau[self.index[i]])
-        for i in self.ahead:
-            prepare = getattr(self.buses[i], "prepare_torques", None)
-            if prepare is not None:
-                prepare(tau[self.index[i]])
+        for i, prepares in zip(self.ahead, self._prepares):
+            if prepares:
+                self.buses[i].prepare_torques(tau[self.index[i]])
         self._armed = bool(self.ahead)
 
     def ahead_now(self, tau: np.ndarray) -> None:

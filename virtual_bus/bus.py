@@ -13,6 +13,7 @@ made per received frame is the can.Message (and its data bytearray).
 from __future__ import annotations
 
 import logging
+import math
 import os
 import select
 import socket
@@ -25,7 +26,7 @@ from can.bus import BusState, CanProtocol
 
 from virtual_bus import wire
 from virtual_bus.errors import (HubConnectionLost, HubInitError, HubNotFoundError,
-                                HubTimeoutError, WireDecodeError)
+                                HubTimeoutError, VirtualBusError, WireDecodeError)
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +50,18 @@ _FAST_MESSAGE = set(getattr(can.Message, "__slots__", ())) == {
     "error_state_indicator", "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame",
     "is_rx", "timestamp"}
 NO_HUB_HINT = "start one with `hil bus` or use `hil demo`"
+
+
+def answer_delay_on(bus: Any, answer_delay_s: float, owner: str,
+                    error: type[Exception] = VirtualBusError) -> float | None:
+    """What an emulated drive group adds to a request's timestamp for its answer's ready time
+    on `bus` (HubBus.takes_ready_at), or None where the bus takes no ready times.
+
+    :raises error: answer_delay_s not finite or negative, naming `owner`.
+    """
+    if not (math.isfinite(answer_delay_s) and answer_delay_s >= 0.0):
+        raise error(f"{owner}: answer_delay_s must be finite and >= 0, got {answer_delay_s!r}")
+    return answer_delay_s if getattr(bus, "takes_ready_at", False) is True else None
 
 
 class HubBus(can.BusABC):

@@ -29,6 +29,7 @@ from drivers.cia402.codec import Broadcast, NmtState, decode_heartbeat, decode_n
 from drivers.cia402.objects import DEFAULT_EDS_PATH, Cia402Joint, check_joints
 from drivers.cia402.statemachine import State402
 from drivers.errors import DriveError, ProtocolDecodeError
+from virtual_bus.bus import answer_delay_on
 from virtual_bus.cia402_drive_model import POLL_IDLE_S, EmulatedDrive
 from virtual_bus.cia402_pdo import Pdo, compile_fast, wrap_int32
 
@@ -73,8 +74,6 @@ class Cia402DeviceGroup:
         self, bus: can.BusABC, joints: Sequence[Cia402Joint], *, eds_path: str | None = None,
         answer_delay_s: float = 0.0,
     ) -> None:
-        if not (math.isfinite(answer_delay_s) and answer_delay_s >= 0.0):
-            raise DriveError(f"Cia402DeviceGroup: answer_delay_s must be finite and >= 0, got {answer_delay_s!r}")
         joints = tuple(joints)
         check_joints(joints)
         self._bus = bus
@@ -90,7 +89,7 @@ class Cia402DeviceGroup:
         self._closed = False
         self._send_lock = self._network.send_lock
         #: added to a SYNC's timestamp for its TPDOs' ready time; None: the bus takes none
-        self.answer_delay_s: float | None = answer_delay_s if getattr(bus, "takes_ready_at", False) is True else None
+        self.answer_delay_s = answer_delay_on(bus, answer_delay_s, "Cia402DeviceGroup", DriveError)
 
     @property
     def joint_names(self) -> tuple[str, ...]:

@@ -60,11 +60,14 @@ class SilenceableBus:
         self._bus = bus
         self.silenced: set[int] = set()
 
-    def send(self, msg: can.Message, timeout: float | None = None, **ready_at: float) -> None:
-        """`ready_at=` only where the wrapped bus takes it (HubBus.takes_ready_at)."""
+    def send(self, msg: can.Message, timeout: float | None = None, ready_at: float | None = None) -> None:
+        """`ready_at` only where the wrapped bus takes it (HubBus.takes_ready_at)."""
         if self.silenced and _sender_node(msg) in self.silenced:
             return
-        self._bus.send(msg, timeout, **ready_at)
+        if ready_at is None:
+            self._bus.send(msg, timeout)
+        else:
+            self._bus.send(msg, timeout, ready_at=ready_at)
 
     @property
     def send_raw(self) -> Callable[..., None] | None:
@@ -74,10 +77,13 @@ class SilenceableBus:
             return None
 
         def send_raw(frame: bytes | bytearray | memoryview, timeout: float | None = None,
-                     **ready_at: float) -> None:
+                     ready_at: float | None = None) -> None:
             if self.silenced and _raw_sender_node(frame) in self.silenced:
                 return
-            send(frame, timeout, **ready_at)
+            if ready_at is None:
+                send(frame, timeout)
+            else:
+                send(frame, timeout, ready_at=ready_at)
 
         return send_raw
 

@@ -49,6 +49,7 @@ from drivers.mit.codec import (
     unpack_command_uints,
 )
 from drivers.mit.models import MitMotor
+from virtual_bus.bus import answer_delay_on
 from virtual_bus.errors import VirtualBusError
 from virtual_bus import mit_rows
 from virtual_bus.mit_rows import CMD as _CMD
@@ -111,8 +112,6 @@ class MitDeviceGroup:
             raise VirtualBusError(f"MitDeviceGroup: reply_length must be 6 or 8, got {reply_length!r}")
         if not math.isfinite(watchdog_s):
             raise VirtualBusError(f"MitDeviceGroup: watchdog_s must be finite, got {watchdog_s!r}")
-        if not (math.isfinite(answer_delay_s) and answer_delay_s >= 0.0):
-            raise VirtualBusError(f"MitDeviceGroup: answer_delay_s must be finite and >= 0, got {answer_delay_s!r}")
         self.motors: tuple[MitMotor, ...] = tuple(motors)
         self.joint_names: tuple[str, ...] = tuple(m.name for m in self.motors)
         self._by_id: dict[int, int] = {}
@@ -143,7 +142,7 @@ class MitDeviceGroup:
                                           temperature_bytes=self._native is not None)
         self._send_raw = getattr(bus, "send_raw", None)
         #: added to a frame's timestamp for its answer's ready time; None: the bus takes none
-        self.answer_delay_s: float | None = answer_delay_s if getattr(bus, "takes_ready_at", False) is True else None
+        self.answer_delay_s = answer_delay_on(bus, answer_delay_s, "MitDeviceGroup")
         self._reply_frame = bytearray(72)  # the compiled way's reply (SocketCAN layout)
         self._reply_views = {16: memoryview(self._reply_frame)[:16], 72: memoryview(self._reply_frame)}
         self._lock = threading.RLock()

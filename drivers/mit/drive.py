@@ -100,9 +100,7 @@ class MitBus:
         self._route = reply_routes(name, self.motors, self.reply_flavour)  # (id, byte0 key) -> motor index
         self._master_ids = frozenset(m.master_id for m in self.motors)
         n = len(self.motors)
-        self._q = [0.0] * n
-        self._dq = [0.0] * n
-        self._tau = [0.0] * n
+        self._q, self._dq, self._tau = [0.0] * n, [0.0] * n, [0.0] * n  # the latest feedback, joint side
         self.commands_ahead = commands_ahead
         # what each motor owes, limp counts
         self._replies = ReplyAccounts(self.motors, self.counters, ahead=commands_ahead)
@@ -117,10 +115,10 @@ class MitBus:
         # Per motor: the pure-torque command template and its torque encoder; reply code ->
         # joint-side value tables (drivers.mit.host_tables: bit-identical to the codec).
         self._tx = torque_templates(self.motors)
+        self._rx = [joint_tables(m) for m in self.motors]
         # the next commands, encoded (prepare_torques), their joint-side torques, and whether unsent
         self._prepared: list[can.Message | None] = [None] * n
         self._prepared_cmd, self._armed = [0.0] * n, False
-        self._rx = [joint_tables(m) for m in self.motors]
         for key in ("torque_clamped", "torque_nonfinite", "tx_errors", "late_replies", "replies_written_off"):
             self.counters.extra.setdefault(key, 0)
 
@@ -325,9 +323,7 @@ class MitBus:
 
     def send_torques(self, torque: Sequence[float] | np.ndarray) -> None:
         """One pure-torque command per motor (kp = kd = 0, t_ff = τ at the motor, clamped).
-
-        :raises DriveError: not started, or wrong number of torques.
-        """
+        :raises DriveError: not started, or wrong number of torques."""
         self.prepare_torques(torque)
         self.send_prepared()
 
