@@ -36,6 +36,14 @@ def buses() -> Iterator[list[HubBus]]:
     yield from hub_clients()
 
 
+def past(t: float) -> None:
+    """Return once the wall clock (the hub's stamps' clock) has passed `t`: an answer sent
+    before its own ready time goes out at its arrival (no launch times), so a test of the ready
+    time sends after it. A spin of at most the few tens of µs asked for, not a wait for an event."""
+    while time.time() <= t:
+        pass
+
+
 def request_answer(sock: str, buses: list[HubBus], ready_after: float | None
                    ) -> tuple[can.Message, can.Message, dict, float, float]:
     """A requests, B answers (with a ready time `ready_after` the request's end, or none), and a
@@ -48,6 +56,8 @@ def request_answer(sock: str, buses: list[HubBus], ready_after: float | None
     if ready_after is None:
         b.send(std(0x101))
     else:
+        if ready_after < 1.0:  # a ready time the answer is meant to be sent after
+            past(request.timestamp + ready_after)
         b.send(std(0x101), ready_at=request.timestamp + ready_after)
     seen = recv_n(mon, 2)
     received_at = time.time()
@@ -141,6 +151,7 @@ def test_emulated_mit_motors_answer_their_turnaround_after_the_command(sock_dir:
         for data in (special_frame(MitSpecial.ENTER_MOTOR_MODE), encode_command(0.1, 0.0, 5.0, 0.5, 0.2, motor.ranges)):
             host.send(can.Message(arbitration_id=1, data=data, is_extended_id=False))
             command = recv_n(dev, 1)[0]
+            past(command.timestamp + delay)
             group.handle(command, time.monotonic())
             reply = recv_n(host, 1)[0]
             assert reply.timestamp - command.timestamp == pytest.approx(
@@ -183,6 +194,7 @@ def test_emulated_cia402_drives_answer_a_sync_their_turnaround_after_it(sock_dir
         assert {m.arbitration_id for m in recv_n(host, len(joints))} == {0x700 + j.node_id for j in joints}  # operational
         host.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
         sync = recv_n(dev, 1)[0]
+        past(sync.timestamp + delay)
         group.on_sync(time.monotonic(), None, b"", sync.timestamp)
         tpdos = recv_n(host, len(joints))
         stats = {c["name"]: c for c in read_hub_stats(sock)["clients"]}["plant"]
