@@ -245,6 +245,10 @@ class ControlLoop:
         # CiA 402, overlapped: wake `lead` before the deadline, take the feedback (the previous
         # SYNC's answers) and compute; SYNC and the commands then go out back to back on it
         lead_ns = int(self.compute_lead * period_ns) if self._sync_last else 0
+        # realtime: the last two cycles overran their period, so the wire's backlog is not
+        # draining by itself; at the next deadline the buses hold back commands to motors that
+        # still owe their last answer (drivers.mit.accounting)
+        behind = overran = False
         while not self.stop_requested and (n_cycles is None or k < n_cycles):
             # an answer that was late for the last cycle's compute is taken after its SYNC, so this
             # cycle's one comes after this SYNC too (collect): wake on the deadline, as without the lead
@@ -276,7 +280,7 @@ class ControlLoop:
                 for bus in self.buses:
                     bus.begin_cycle()
                 if out.ahead:  # the previous cycle's command, on the deadline, before the feedback
-                    out.on_deadline(self.tau_cmd)
+                    out.on_deadline(self.tau_cmd, behind=behind)
                 missing = self._collect(self._io_deadline(wait_s, t_sync))
             missing_before = missing
             self._gather()
@@ -357,6 +361,7 @@ class ControlLoop:
             res.io.add(io_ns)
             res.missing_frames += missing
             res.missed_deadlines += int(overrun or late > period_ns)
+            behind, overran = overrun and overran, overrun
             prev_k = k
             k += 1
             seq += 1

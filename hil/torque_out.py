@@ -38,12 +38,14 @@ class TorqueOut:
         """A new run: nothing prepared yet (the first deadline encodes and sends)."""
         self._armed = False
 
-    def on_deadline(self, tau: np.ndarray) -> None:
+    def on_deadline(self, tau: np.ndarray, *, behind: bool = False) -> None:
         """The ahead buses' commands: the ones prepared after the last compute; encoded here by a
-        bus that cannot prepare them, and at the first deadline."""
+        bus that cannot prepare them, and at the first deadline. ``behind``: the last two cycles
+        overran; a bus that prepares holds back the commands of motors that still owe their
+        last answer, so that the wire catches up at once (drivers.mit.accounting)."""
         for i, prepares in zip(self.ahead, self._prepares):
             if self._armed and prepares:
-                self.buses[i].send_prepared()
+                self.buses[i].send_prepared(behind=behind)
             else:
                 self.buses[i].send_torques(tau[self.index[i]])
         self._armed = False

@@ -68,6 +68,20 @@ def answered_commands(result: dict, config: Path, lags: tuple[int, ...]) -> np.n
     return np.all(ok[first:], axis=1)[fresh]
 
 
+def held_commands(result: dict, config: Path) -> tuple[int, list[int]]:
+    """Command frames missing from the wire, from the second cycle to the one before last (the
+    first and the last carry the start-up and stop frames too), and the cycles they were
+    missing in that did not follow two overruns: a loop on schedule holds back nothing."""
+    rec = read_recording(result["recording"])
+    ids = [m.motor_id for m in mit_motors(group_joints(load_config(config))[0])]
+    tx = rec.frames[(rec.frames["tx"] == 1) & np.isin(rec.frames["can_id"], ids)]
+    per_cycle = np.bincount(tx["cycle"].astype(np.int64), minlength=rec.cycles.size)[1:rec.cycles.size - 1]
+    short = np.flatnonzero(per_cycle < len(ids)) + 1
+    overrun = rec.cycles["overrun"].astype(bool)
+    unexplained = [int(k) for k in short if k < 3 or not (overrun[k - 1] and overrun[k - 2])]
+    return int(np.sum(len(ids) - per_cycle[per_cycle < len(ids)])), unexplained
+
+
 @pytest.mark.parametrize("config", ["arm3dof_mit.toml", "arm3dof_mit_fd.toml"])
 def test_mit_lockstep_demo_tracks(tmp_path: Path, config: str) -> None:
     path = CONFIGS / config
@@ -102,6 +116,10 @@ def test_mit_realtime_late_replies_cost_held_cycles_not_delay(tmp_path: Path) ->
     # below fell towards 0 (0.04 measured) and the arm hit the velocity limit.
     matched = answered_commands(result, path, (1, 2))
     assert matched.mean() > 0.95, matched.mean()
+    # behind schedule (two overruns in a row), the loop held back the commands of motors that
+    # still owed an answer, and only then: the wire's missing commands are the count, no more
+    held, unexplained = held_commands(result, path)
+    assert held == result["bus"]["counters"]["can0"]["extra"]["commands_held"] and not unexplained, (held, unexplained)
     assert result["stop_reason"] == "NONE", (result["stop_reason"], result["stop_detail"])
 
 

@@ -37,6 +37,19 @@ deadline but at the next one (``sent(i)`` with ``ahead``): they are held apart u
 one of them early (the newest state). So the collect waits for exactly the answers to the
 last cycle's commands, however close behind them the new ones go out.
 
+Behind schedule (the loop's last two cycles overran their period: the wire's backlog is not
+draining by itself), a motor that still owes the answer to its last command gets no new one at
+this deadline (``hold_owing``, counted in ``counters.extra["commands_held"]``), unless its
+command was held at the last deadline too. A command queued behind an unanswered one reaches
+its motor late, and its answer makes the next cycle late in turn: on a bus near its limit such
+a backlog drains only by the period's spare wire time per cycle (at 96 % of the MIT limit,
+~25 µs), so one stall of the host became twenty late cycles. Held, the motor keeps its last
+command one period more (as it would until its watchdog), the wire is free for the owed
+answers, and the next cycle's feedback of that motor is stale (missing: the loop holds its
+torque, as for a command that could not be sent). After a single overrun the backlog drains
+within a period at lower rates, and holding would only cost that stale cycle. Never
+twice in a row, so a motor that stopped answering still gets every other command.
+
 Every frame of a 1 kHz loop passes through here, so the state is plain lists and ints updated
 in place, and each frame costs one method call (``expect`` or ``on_reply``).
 """
@@ -80,7 +93,7 @@ class ReplyAccounts:
 
     __slots__ = ("n_missing", "n_extra", "unaccounted", "ahead", "_n", "_counters", "_owed", "_heard", "_short",
                  "_stale", "_extra", "_irregular", "_unsent", "_any_unsent", "_limp", "_limp_floor", "_early",
-                 "_any_early", "_unsent_early", "_any_unsent_early")
+                 "_any_early", "_unsent_early", "_any_unsent_early", "_held", "_any_held")
 
     def __init__(self, motors: Sequence[MitMotor], counters: BusCounters, *, ahead: bool = False) -> None:
         self.ahead = ahead
@@ -109,6 +122,8 @@ class ReplyAccounts:
         self._unsent_early = [False] * n  # ahead: per motor, this cycle's command could not be sent
         self._any_unsent_early = False
         self._limp = [0] * n  # per motor: replies in a row that reported (almost) none of the command
+        self._held = [False] * n  # per motor: its command was held back at the last deadline
+        self._any_held = False
 
     def expect(self, i: int) -> None:
         """A frame went out to motor i: it owes one more reply."""
@@ -158,6 +173,25 @@ class ReplyAccounts:
             return
         self._unsent[i] = True
         self._any_unsent = True
+
+    def hold_owing(self) -> tuple[int, ...]:
+        """Behind schedule, after ``begin_commands``: the motors whose new command waits a cycle
+        (module doc); each is marked as not sent and counted."""
+        owed, held = self._owed, self._held
+        now = tuple(i for i, n in enumerate(owed) if n and not held[i])
+        self._held = [i in now for i in range(self._n)]
+        self._any_held = bool(now)
+        for i in now:
+            self.not_sent(i)
+        if now:
+            self._counters.extra["commands_held"] += len(now)
+        return now
+
+    def hold_none(self) -> tuple[int, ...]:
+        """On schedule: every motor gets its command (and none was held at this deadline)."""
+        if self._any_held:
+            self._held, self._any_held = [False] * self._n, False
+        return ()
 
     def on_reply(self, i: int, tau: float, cmd: float) -> bool:
         """Motor i answered, reporting torque ``tau`` against ``cmd`` last commanded (joint side).

@@ -102,12 +102,9 @@ class MitBus:
         n = len(self.motors)
         self._q, self._dq, self._tau = [0.0] * n, [0.0] * n, [0.0] * n  # the latest feedback, joint side
         self.commands_ahead = commands_ahead
-        # what each motor owes, limp counts
-        self._replies = ReplyAccounts(self.motors, self.counters, ahead=commands_ahead)
-        self._sent_at = 0.0  # monotonic time of the last send_torques
-        self._due_sent_at = 0.0  # ... of the commands whose replies the next collect waits for
-        # per motor: the last commanded torque (joint side), judged against the replies' torque
-        self._cmd = [0.0] * n
+        self._replies = ReplyAccounts(self.motors, self.counters, ahead=commands_ahead)  # what each owes, limp counts
+        self._sent_at = self._due_sent_at = 0.0  # monotonic: the last send; the one the next collect answers
+        self._cmd = [0.0] * n  # per motor: the last torque sent (joint side), judged against the replies'
         self._to_joint = [m.direction * m.gear_ratio for m in self.motors]
         self._status = [DriveStatus(joint=m.name, node_id=m.motor_id) for m in self.motors]
         self._engaged = False  # some motor may be in motor mode: stop() must exit it
@@ -119,8 +116,8 @@ class MitBus:
         # the next commands, encoded (prepare_torques), their joint-side torques, and whether unsent
         self._prepared: list[can.Message | None] = [None] * n
         self._prepared_cmd, self._armed = [0.0] * n, False
-        for key in ("torque_clamped", "torque_nonfinite", "tx_errors", "late_replies", "replies_written_off"):
-            self.counters.extra.setdefault(key, 0)
+        self.counters.extra.update(dict.fromkeys(("torque_clamped", "torque_nonfinite", "tx_errors", "late_replies",
+                                                  "replies_written_off", "commands_held"), 0))
 
     _joint_tables = staticmethod(joint_tables)  # the reply tables of a motor, as MitBus decodes
 
@@ -349,8 +346,9 @@ class MitBus:
             frames[i] = self._message(m, data)
         self._armed = True
 
-    def send_prepared(self) -> None:
-        """The prepared commands back to back on the wire, then their accounting.
+    def send_prepared(self, *, behind: bool = False) -> None:
+        """The prepared commands back to back on the wire, then their accounting. ``behind`` (the loop's
+        last two cycles overran): a motor that still owes its last answer gets none (accounting.hold_owing).
         :raises DriveError: nothing prepared since the last send (each is sent once)."""
         if not self._armed:
             raise DriveError(f"MitBus {self.name}: send_prepared without prepare_torques")
@@ -358,16 +356,19 @@ class MitBus:
         self._sent_at = time.monotonic()
         if not self.commands_ahead:
             self._due_sent_at = self._sent_at
-        frames = self._prepared
-        sent = [self._put(msg, cyclic=True) for msg in frames]
-        self._cmd[:] = self._prepared_cmd
+        frames, cmd = self._prepared, self._prepared_cmd
         replies = self._replies
         replies.begin_commands()
+        if behind:  # the answers that came since the last collect are not owed any more
+            self._drain()
+        held = replies.hold_owing() if behind else replies.hold_none()
+        sent = [i not in held and self._put(msg, cyclic=True) for i, msg in enumerate(frames)]
         for i, msg in enumerate(frames):
-            if sent[i]:
+            if sent[i]:  # (a motor not sent to keeps its last command, judged by the limp check)
+                self._cmd[i] = cmd[i]
                 self._sent(msg)
                 replies.sent(i)
-            else:  # not on the wire: no answer to wait for, but next cycle's feedback is stale
+            elif i not in held:  # not on the wire: no answer to wait for, but next cycle's feedback is stale
                 replies.not_sent(i)
 
     def statuses(self) -> list[DriveStatus]:
