@@ -39,6 +39,8 @@ COLLECT_WINDOW = 0.9
 #: computing before the SYNC: added to the compute's recent high when deciding whether the
 #: feedback came in time for it (the gather and the first frames' encoding)
 COMPUTE_MARGIN_NS = 20_000
+#: controller steps run off the clock before the first deadline (results dropped: step is pure)
+WARM_UP_STEPS = 50
 
 
 @dataclass(frozen=True)
@@ -128,6 +130,14 @@ class ControlLoop:
             missing = getattr(bus, "missing_joints", None)
             names += [f"{n} on {bus.name}" for n in missing()] if missing is not None else []
         return names
+
+    def _warm_up(self, state: Any, dt: float) -> None:
+        """The reference and the controller's step, run before the clock starts: the first cycle
+        otherwise pays for cold code and caches (measured: cycle 0's compute ~300 µs against
+        ~90 µs after, which at 1.5 kHz and above overran the first cycles of every run)."""
+        measurement = Measurement(self.q.copy(), self.dq.copy())
+        for _ in range(WARM_UP_STEPS):
+            self.controller.step(state, measurement, self.reference(0.0), dt)
 
     def _gather(self) -> None:
         for bus, (q, dq, tau, ix) in zip(self.buses, self._parts):
@@ -231,6 +241,8 @@ class ControlLoop:
         started = time.monotonic()
         self.frames.sink = self.sink
         self.frames.flush()  # start-up traffic (NMT, SDO, enable sequence) is recorded too
+        if not self.lockstep:
+            self._warm_up(self.controller.initial_state(), dt)
         self.pacer.start()
         k = 0  # schedule slot: deadline k is base + k * period
         seq = 0  # cycles actually run (contiguous in the recording)
