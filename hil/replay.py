@@ -197,6 +197,10 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
     startup_before = 0
     last_frame_cycle = -1
     stopped = False  # at a missing cycle: the rest of the run is read for its completeness only
+    # realtime, the last two cycles overran: the loop held back the commands of MIT motors that
+    # still owed their last answer (drivers.mit.accounting, "Behind schedule")
+    overran = (False, False)
+    held = 0
     for window in stream.windows():
         for stamp, changes in _gain_changes(window.events).items():
             swaps.setdefault(stamp, []).extend(changes)
@@ -282,11 +286,16 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
                 tau_cmd[:] = 0.0
             diverged |= _compare(result, k, names, "tau_ctrl", row["tau_ctrl"], np.asarray(tau_ctrl, dtype=float))
             diverged |= _compare(result, k, names, "tau_cmd", row["tau_cmd"], tau_cmd)
+            behind = clock == "realtime" and all(overran)
+            overran = (overran[1], bool(row["overrun"]))
             for bus, ix, side in sides:
                 on_wire = sent if bus in lagged else row["tau_cmd"]
                 for local, i in enumerate(ix):
                     expected = side.encode(local, float(on_wire[i]))
                     got = commands.get(int(i))
+                    if got is None and behind and bus in lagged:
+                        held += 1
+                        continue
                     if got != expected:
                         diverged = True
                         if result.first_divergence is None:
@@ -302,6 +311,8 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
                 result.divergent_cycles += 1
                 result.identical = False
     result.complete_recording = stream.complete
+    if held:
+        result.notes.append(f"{held} command(s) held back while the loop was behind its schedule (not on the wire)")
     if not result.cycles_compared:
         raise ReplayError(f"{path}: no complete cycle in the recording: nothing to replay")
     return result

@@ -25,6 +25,7 @@ from drivers.mit.drive import MitBus
 from hil.buses import command_lag, group_joints, mit_motors
 from hil.config import load_config
 from hil.readback import read_recording
+from hil.replay import replay
 from tests.conftest import CONFIGS, REPO
 
 #: steady state starts at the scenario's steady_after_s (2 s): 2 s of it
@@ -120,6 +121,10 @@ def test_mit_realtime_late_replies_cost_held_cycles_not_delay(tmp_path: Path) ->
     # still owed an answer, and only then: the wire's missing commands are the count, no more
     held, unexplained = held_commands(result, path)
     assert held == result["bus"]["counters"]["can0"]["extra"]["commands_held"] and not unexplained, (held, unexplained)
+    # and the replay, which re-derives every command frame, knows which were held back
+    rep = replay(result["recording"], config=str(path))
+    assert rep.identical, rep.first_divergence
+    assert any(f"{held} command(s) held back" in n for n in rep.notes) == bool(held), rep.notes
     assert result["stop_reason"] == "NONE", (result["stop_reason"], result["stop_detail"])
 
 
