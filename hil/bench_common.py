@@ -294,6 +294,10 @@ def loop_numbers(result: Mapping[str, Any]) -> dict[str, Any]:
         "exit_code": result.get("exit_code"), "stop_reason": result.get("stop_reason"),
         "bus_load": result.get("bus", {}).get("loads"),
         "stalls": result.get("stalls"),  # hil.stats.schedule_stalls, with its CPU-quota test
+        # MIT commands held back while the loop was behind (drivers.mit.accounting): each makes
+        # at most one of the missing frames above
+        "commands_held": sum(int((c.get("extra") or {}).get("commands_held", 0))
+                             for c in (result.get("bus", {}).get("counters") or {}).values()),
     }
 
 

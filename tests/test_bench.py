@@ -133,6 +133,8 @@ def test_bench_bus_writes_the_report(tmp_path: Path) -> None:
     case = rep["cases"]["mit"]
     assert {"achieved_hz", "limit_hz", "achieved_over_limit", "trials"} <= set(case)
     assert case["trials"] and all("sustained" in t for t in case["trials"])
+    # the held-back commands are counted, and each is one of the missing frames at most
+    assert all(0 <= t["commands_held"] <= t["missing_frames"] for t in case["trials"]), case["trials"]
     assert 0.0 <= case["achieved_over_limit"] <= 1.0
     assert case["io_schedule"] == "overlapped" and set(case["schedules"]) == {"overlapped"}
 
