@@ -52,7 +52,28 @@ def machine_info() -> dict[str, Any]:
         "preempt_boot": next((w.split("=", 1)[1] for w in cmdline.split() if w.startswith("preempt=")), None),
         "loadavg": list(os.getloadavg()), "python": platform.python_version(),
         "hypervisor": "hypervisor" in _read("/proc/cpuinfo"),
+        "damon": damon_monitors(),
     }
+
+
+DAMON_ADMIN = Path("/sys/kernel/mm/damon/admin/kdamonds")
+
+
+def damon_monitors(root: Path = DAMON_ADMIN) -> list[dict[str, Any]]:
+    """The kernel's running DAMON monitors (kdamond threads) and how often each samples: on
+    this project's VM one ran 1-9 ms every 0.5 s on either CPU, and with preempt=none that
+    delays a SCHED_FIFO loop on its CPU by as much (docs/performance.md)."""
+    out = []
+    for kd in sorted(root.glob("[0-9]*")) if root.is_dir() else ():
+        if _read(str(kd / "state")).strip() != "on":
+            continue
+        for ctx in sorted((kd / "contexts").glob("[0-9]*")):
+            sample = _read(str(ctx / "monitoring_attrs" / "intervals" / "sample_us")).strip()
+            out.append({"kdamond": int(kd.name), "pid": int(_read(str(kd / "pid")).strip() or 0) or None,
+                        "operations": _read(str(ctx / "operations")).strip() or None,
+                        "sample_us": int(sample) if sample.isdigit() else None,
+                        "paused": _read(str(ctx / "pause")).strip() == "Y"})
+    return out
 
 
 def _read(path: str) -> str:

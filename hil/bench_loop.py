@@ -194,8 +194,12 @@ def _fmt(d: dict[str, Any]) -> str:
 
 def print_loop_report(rep: dict[str, Any], log=print) -> None:
     m = rep["machine"]
-    log(f"machine: {m['nproc']} CPU {m['cpu_model']}, kernel {m['kernel']} ({'PREEMPT_RT' if m['preempt_rt'] else 'no RT'}), "
-        f"load {m['loadavg'][0]:.1f}")
+    log(f"machine: {m['nproc']} CPU {m['cpu_model']}, kernel {m['kernel']} ({'PREEMPT_RT' if m['preempt_rt'] else 'no RT'}"
+        f"{', preempt=' + m['preempt_boot'] if m.get('preempt_boot') else ''}), load {m['loadavg'][0]:.1f}")
+    for d in m.get("damon") or ():
+        if not d["paused"] and d["sample_us"]:
+            log(f"machine: the kernel's DAMON thread (kdamond.{d['kdamond']}) samples {d['operations']} every "
+                f"{d['sample_us'] / 1e6:g} s: on its CPU a SCHED_FIFO loop can wait for it (docs/performance.md)")
     if rep.get("quota_like_runs"):
         n_runs = sum(len(v) for v in rep["runs"].values())
         log(f"machine: in {rep['quota_like_runs']} of {n_runs} runs the loop's stalls ended at one phase of the 100 ms "

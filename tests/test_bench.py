@@ -170,3 +170,23 @@ def test_a_soak_that_skipped_stalled_slots_still_ran_its_whole_schedule(tmp_path
     whole = report["stop_reason"] == "NONE"
     assert (report["cycles"] + report["skipped"] >= 1500) == whole, report
     assert report["ok"] == whole and (code == 0) == whole
+
+
+def test_damon_monitors_are_read_from_the_kernels_admin_tree(tmp_path: Path) -> None:
+    """The kdamond threads that are on, from a tree laid out as /sys/kernel/mm/damon/admin."""
+    from hil.bench_common import damon_monitors
+
+    def put(rel: str, text: str) -> None:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text + "\n")
+
+    put("0/state", "on")
+    put("0/pid", "344")
+    put("0/contexts/0/operations", "paddr")
+    put("0/contexts/0/pause", "N")
+    put("0/contexts/0/monitoring_attrs/intervals/sample_us", "500000")
+    put("1/state", "off")  # stopped: not listed
+    put("1/contexts/0/operations", "vaddr")
+    assert damon_monitors(tmp_path) == [{"kdamond": 0, "pid": 344, "operations": "paddr", "sample_us": 500000,
+                                         "paused": False}]
+    assert damon_monitors(tmp_path / "absent") == []
