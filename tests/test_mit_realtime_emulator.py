@@ -35,6 +35,7 @@ class Capture:
 
 def test_answering_first_reports_the_state_integrating_first_would(monkeypatch: pytest.MonkeyPatch) -> None:
     import virtual_bus.emulator as emulator_module
+    import virtual_bus.emulator_mit as emulator_mit
     from drivers.mit import MitSpecial, encode_command, special_frame
     from hil.buses import device_group
     from hil.plant_main import build_plant
@@ -57,7 +58,7 @@ def test_answering_first_reports_the_state_integrating_first_would(monkeypatch: 
     def feed(k: int, msgs: list[can.Message], now: float) -> None:
         for i, (emu, _, _) in enumerate(rigs):
             # rig 0 integrates first: no span is short enough to be answered from a prediction
-            monkeypatch.setattr(emulator_module, "MIT_PREDICT_MAX_S", 0.0 if i == 0 else 0.8e-3)
+            monkeypatch.setattr(emulator_mit, "MIT_PREDICT_MAX_S", 0.0 if i == 0 else 0.8e-3)
             for j, msg in enumerate(msgs):
                 emu.handle(emu.buses[0], msg, now + 125e-6 * j)
 

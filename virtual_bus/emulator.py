@@ -10,7 +10,8 @@ is integrated once every SYNC bus answered the cycle's SYNC, while the controlle
 MIT motors have no SYNC: each applies a command when it arrives and answers at once with the
 arm's state at that instant. In realtime the answer reports the arm predicted to the frame's
 arrival and the exact integration follows once the command round is complete
-(virtual_bus/mit_realtime.py says why and when a frame waits for it instead). With the arm
+(virtual_bus/mit_realtime.py says why and when a frame waits for it instead; the path itself is
+the mixin virtual_bus/emulator_mit.py). With the arm
 released and every drive enabled, that steady state is served by a compiled loop
 (virtual_bus/mit_server.py) that hands everything else back to the code here.
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from virtual_bus.arm import ArmPlant
 from virtual_bus.emulator_loop import RunLoop, selectable
+from virtual_bus.emulator_mit import MitRealtimePath
 from virtual_bus.emulator_types import (
     DriveFaultEvent,
     EmulatedBus,
@@ -40,9 +42,8 @@ from virtual_bus.emulator_types import (
 from virtual_bus.errors import VirtualBusError
 from virtual_bus.mit_server import CompiledMitServer
 
-# MIT_PREDICT_MAX_S is read from this module's namespace at each frame, so setting
-# virtual_bus.emulator.MIT_PREDICT_MAX_S changes it (tests/test_mit_realtime_emulator.py)
-from virtual_bus.mit_realtime import MIT_CATCH_UP_S, MIT_PREDICT_MAX_S, event_within, is_special, predicted
+from virtual_bus import emulator_mit
+from virtual_bus.mit_realtime import MIT_CATCH_UP_S, MIT_PREDICT_MAX_S
 
 __all__ = ["CLOCKS", "MIT_CATCH_UP_S", "MIT_PREDICT_MAX_S", "DriveFaultEvent", "EmulatedBus", "Emulator",
            "EmulatorError", "EmulatorStats", "SilenceableBus"]
@@ -64,7 +65,7 @@ SYNC_ANSWER_MAX_LAG_PERIODS = 4
 CATCH_UP_AB4_PERIODS = 5
 
 
-class Emulator(RunLoop):
+class Emulator(RunLoop, MitRealtimePath):
     def __init__(self, plant: ArmPlant, buses: Sequence[EmulatedBus], *, clock: str, period_s: float,
                  on_trigger: Callable[[float], None] | None = None,
                  faults: Sequence[DriveFaultEvent] = ()) -> None:
@@ -322,58 +323,9 @@ class Emulator(RunLoop):
         if round_complete and self._primary is None:
             self._trigger(now)
 
-    def _handle_mit_realtime(self, eb: EmulatedBus, msg: can.Message, now: float) -> bool:
-        """One frame on a realtime MIT bus (virtual_bus/mit_realtime.py): answered from the arm
-        predicted to `now`; the exact integration of the spans since the arm's integrated time,
-        each on the torques that held over it, waits until the command round is complete (or
-        the arm is idle, or must be exact). Returns whether the frame completed a command round."""
-        t = now - self._t0
-        if (not self._released or is_special(msg) or t - self.plant.t > MIT_PREDICT_MAX_S
-                or event_within(self.plant, self._faults, t - self.plant.t)):
-            self._flush_spans()
-            self._advance_realtime(now)  # integrate first, exactly
-            self._publish_state()
-            self._mit_catch_up_at = now + MIT_CATCH_UP_S
-            return bool(eb.group.handle(msg, now))
-        if self._mit_spans:
-            t_last, q, dq = self._mit_pred
-        else:  # a round begins: the brakes as a drive left them (a plain command changes none)
-            self._update_brakes()
-            t_last, q, dq = self.plant.t, None, None
-        held = self._torques().copy()  # the torques since t_last, until this frame
-        if t > t_last:
-            if q is None:
-                q, dq = self.plant.q, self.plant.dq
-            q, dq = self._predicted(t_last, q, dq, t - t_last, held)
-            self._mit_spans.append((t, held))
-            self._mit_pred = (t, q, dq)
-        if q is not None:
-            self._publish(q, dq)
-        done = bool(eb.group.handle(msg, now))
-        if done:
-            self._flush_spans()
-        self._mit_catch_up_at = now + MIT_CATCH_UP_S
-        return done
-
-    def _flush_spans(self) -> None:
-        """Integrate the arm exactly over the spans the answers were predicted for."""
-        if not self._mit_spans:
-            return
-        for t_end, tau in self._mit_spans:
-            self.plant.advance_to(t_end, tau)
-            self._apply_brakes()
-        self._mit_spans.clear()
-        self._publish_state()
-
     def _compiled_server(self) -> CompiledMitServer | None:
         """The realtime MIT plant's compiled serving loop, where it applies (virtual_bus/mit_server.py)."""
-        return CompiledMitServer.build(self, self.period_s, CATCH_UP_AB4_PERIODS, MIT_PREDICT_MAX_S)
-
-    def _predicted(self, t: float, q: np.ndarray, dq: np.ndarray, span: float,
-                   tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The arm `span` after state (t, q, dq) on `tau`, the braked joints held: every answer's
-        prediction goes through here (mit_realtime.predicted), so a test can watch them."""
-        return predicted(self.plant, self._braked, t, q, dq, span, tau)
+        return CompiledMitServer.build(self, self.period_s, CATCH_UP_AB4_PERIODS, emulator_mit.MIT_PREDICT_MAX_S)
 
     def _next_poll(self, dev: float) -> float:
         """When the drives' timers are next due (device time); realtime MIT: also when the arm

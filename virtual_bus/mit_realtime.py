@@ -16,7 +16,7 @@ and the round's three in a row: the last reply of a 1 kHz cycle came close to th
 often after it.)
 
 This module is the logic of that path (the prediction, and what makes a frame wait for the
-exact integration); virtual_bus/emulator.py sequences it with the drives and the plant.
+exact integration); virtual_bus/emulator_mit.py sequences it with the drives and the plant.
 """
 from __future__ import annotations
 
