@@ -136,7 +136,7 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
     from hil.pacing import make_pacer
     from hil.recording_parts import PART_METADATA
     from hil.service import make_stale_hold, make_supervisor
-    from hil.supervisor import FLAG_STOPPING, StopReason, controller_step
+    from hil.supervisor import FLAG_STOPPING, StopReason, behind_schedule, controller_step
 
     part = stream.metadata.get(PART_METADATA)
     if part is not None:  # the controller's state at a later part's start was never recorded
@@ -199,7 +199,7 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
     stopped = False  # at a missing cycle: the rest of the run is read for its completeness only
     # realtime, the last two cycles overran: the loop held back the commands of MIT motors that
     # still owed their last answer (drivers.mit.accounting, "Behind schedule")
-    overran = (False, False)
+    last_overran = before_overran = False
     held = 0
     for window in stream.windows():
         for stamp, changes in _gain_changes(window.events).items():
@@ -286,8 +286,8 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
                 tau_cmd[:] = 0.0
             diverged |= _compare(result, k, names, "tau_ctrl", row["tau_ctrl"], np.asarray(tau_ctrl, dtype=float))
             diverged |= _compare(result, k, names, "tau_cmd", row["tau_cmd"], tau_cmd)
-            behind = clock == "realtime" and all(overran)
-            overran = (overran[1], bool(row["overrun"]))
+            behind = clock == "realtime" and behind_schedule(last_overran, before_overran)
+            before_overran, last_overran = last_overran, bool(row["overrun"])
             for bus, ix, side in sides:
                 on_wire = sent if bus in lagged else row["tau_cmd"]
                 for local, i in enumerate(ix):

@@ -20,7 +20,7 @@ from hil.stats import LatencyHistogram
 from hil.torque_out import TorqueOut
 from hil.softstart import blend
 from hil.supervisor import FLAG_HELD, FLAG_SOFT_START, FLAG_STOPPING, FLAG_TORQUE_LIMITED, StaleHold, StopReason, \
-    Supervisor, controller_step
+    Supervisor, behind_schedule, controller_step
 
 #: how often (cycles) the loop reads drive status for faults besides EMCY frames
 DRIVE_CHECK_EVERY = 10
@@ -260,7 +260,7 @@ class ControlLoop:
         # realtime: the last two cycles overran their period, so the wire's backlog is not
         # draining by itself; at the next deadline the buses hold back commands to motors that
         # still owe their last answer (drivers.mit.accounting)
-        behind = overran = False
+        behind = overran = False  # overran: the last cycle did
         while not self.stop_requested and (n_cycles is None or k < n_cycles):
             # an answer that was late for the last cycle's compute is taken after its SYNC, so this
             # cycle's one comes after this SYNC too (collect): wake on the deadline, as without the lead
@@ -373,7 +373,7 @@ class ControlLoop:
             res.io.add(io_ns)
             res.missing_frames += missing
             res.missed_deadlines += int(overrun or late > period_ns)
-            behind, overran = overrun and overran, overrun
+            behind, overran = behind_schedule(overrun, overran), overrun
             prev_k = k
             k += 1
             seq += 1

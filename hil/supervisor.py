@@ -22,6 +22,14 @@ FLAG_HELD = 0x08  # feedback missing: the last command was held, the controller 
 MAX_STEP_PERIODS = 2
 
 
+def behind_schedule(last_overran: bool, before_overran: bool) -> bool:
+    """Whether the next deadline finds the loop behind: its last two cycles overran, so the
+    wire's backlog is not draining by itself and the MIT buses hold back commands to motors
+    that still owe their last answer (drivers.mit.accounting). The loop and replay both decide
+    with this function."""
+    return last_overran and before_overran
+
+
 def controller_step(missing: int, k: int, last_step_k: int, period_s: float, prev_k: int = -1) -> float | None:
     """The dt for the controller at slot k, or None to hold the last command instead.
 
