@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from hil.bench_common import Cyclictest, config_variant, machine_info, write_json
@@ -25,6 +26,8 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 CASES = {"cia402": "arm3dof.toml", "mit": "arm3dof_mit.toml", "mit_fd": "arm3dof_mit_fd.toml"}
 TWO_BUS_CONFIG = "arm6dof_2bus.toml"
 MAX_MISS_RATE = 0.001
+#: issue 5's target: >= 95 % of the bus-limited rate (probed first by the rate search)
+TARGET_OVER_LIMIT = 0.95
 #: CiA 402 TPDO2 (statusword + torque) goes out every 10th SYNC (drivers.cia402.codec)
 TPDO2_EVERY = 10
 
@@ -121,9 +124,37 @@ def trial(config: str, root: Path, rate: float, *, duration_s: float, priority: 
     return loop
 
 
+def bisect_rate(passes: Callable[[float], bool], limit: float, *, steps: int,
+                target: float | None = TARGET_OVER_LIMIT) -> tuple[float, float]:
+    """(highest rate that passed, lowest that failed) between half the wire's limit (halved
+    while it fails, down to ~50 Hz, then 0) and the limit itself (which cannot be exceeded).
+
+    The first of the `steps` probes inside that bracket is `target` (a fraction of the limit)
+    when it lies inside: the bench's question is whether the target is met, and a plain
+    bisection from half the limit lands on 93.75 % and 96.875 %, never on 95 %.
+    """
+    lo, hi = 0.5 * limit, limit
+    while not passes(lo):
+        hi, lo = lo, lo / 2
+        if lo < 50:
+            lo = 0.0
+            break
+    if lo > 0 and passes(hi):
+        return hi, hi
+    for step in range(steps):
+        aim = None if target is None else target * limit
+        mid = aim if step == 0 and aim is not None and lo < aim < hi else (lo + hi) / 2
+        if passes(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo, hi
+
+
 def search_rate(config: str, root: Path, *, duration_s: float, steps: int, priority: int, cpu: int | None,
-                tag: str, schedule: str = "sequential", tries: int = 2, log=print) -> dict[str, Any]:
-    """Bisection between a rate that sustains and the wire's limit (which cannot be exceeded)."""
+                tag: str, schedule: str = "sequential", tries: int = 2, target: float | None = TARGET_OVER_LIMIT,
+                log=print) -> dict[str, Any]:
+    """The highest rate that sustains (bisect_rate), its trials, and the limit."""
     cfg = load_config(config)
     limits = bus_limit(cfg)
     limit = min(v["limit_hz"] for v in limits.values())
@@ -147,23 +178,10 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
                 return True
         return False
 
-    lo, hi = 0.5 * limit, limit
-    while not run(lo):  # find a floor that works (halve, a few times at most)
-        hi, lo = lo, lo / 2
-        if lo < 50:
-            lo = 0.0
-            break
-    if lo > 0 and run(hi):
-        lo = hi
-    else:
-        for _ in range(steps):
-            mid = (lo + hi) / 2
-            if run(mid):
-                lo = mid
-            else:
-                hi = mid
+    lo, hi = bisect_rate(run, limit, steps=steps, target=target)
     return {"config": config, "io_schedule": schedule, "limit_hz": limit, "buses": limits, "achieved_hz": lo,
-            "achieved_over_limit": lo / limit, "resolution_hz": hi - lo, "trials": trials}
+            "achieved_over_limit": lo / limit, "resolution_hz": hi - lo, "target_over_limit": target,
+            "trials": trials}
 
 
 def bench_bus(*, cases: tuple[str, ...] = tuple(CASES), duration_s: float = 3.0, steps: int = 4,
@@ -201,8 +219,8 @@ def bench_bus(*, cases: tuple[str, ...] = tuple(CASES), duration_s: float = 3.0,
                                              key=lambda t: (t["sustained"], -t["miss_rate"]))
     ratios = [c["achieved_over_limit"] for c in report["cases"].values()]
     report["min_achieved_over_limit"] = min(ratios) if ratios else None
-    report["targets"] = {"achieved_over_limit>=0.95": {k: c["achieved_over_limit"] >= 0.95
-                                                       for k, c in report["cases"].items()}}
+    report["targets"] = {f"achieved_over_limit>={TARGET_OVER_LIMIT:g}": {
+        k: c["achieved_over_limit"] >= TARGET_OVER_LIMIT for k, c in report["cases"].items()}}
     return report
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.bench_bus import bus_limit, cycle_frames, sustains
+from hil.bench_bus import bisect_rate, bus_limit, cycle_frames, sustains
 from hil.bench_common import config_variant, dump_toml, histogram_percentiles, lost_slots
 from hil.bench_loop import completed, quota_like
 from hil.cli import main
@@ -86,6 +86,29 @@ def test_sustains_does_not_charge_the_bus_with_what_the_machine_lost() -> None:
     assert sustains(stalled | {"missed": 10} | other_cpu)
     assert not sustains(stalled | other_cpu)
     assert not sustains(stalled | {"cyclictest": {"error": "failed", "lost_slots": 15}})
+
+
+def test_the_rate_search_probes_the_target_first_and_brackets_the_stack() -> None:
+    """A stack that carries up to `ceiling` Hz: the search asks the target (95 % of the limit)
+    first, then bisects on the side it fell; the answer brackets the ceiling either way."""
+    limit = 1600.0
+    for ceiling, steps in ((1530.0, 4), (1515.0, 4), (1100.0, 5), (1600.0, 3), (300.0, 3)):
+        asked: list[float] = []
+
+        def passes(rate: float) -> bool:
+            asked.append(rate)
+            return rate <= ceiling
+
+        lo, hi = bisect_rate(passes, limit, steps=steps)
+        assert lo <= ceiling and (hi > ceiling or lo == hi == limit), (ceiling, lo, hi, asked)
+        if 0.5 * limit <= ceiling < limit:
+            assert asked[:3] == [0.5 * limit, limit, 0.95 * limit]  # bracket, then the target
+            assert len(asked) == 2 + steps
+        assert (lo >= 0.95 * limit) == (ceiling >= 0.95 * limit)  # the target's answer is exact
+    # no target: a plain bisection, which never lands on 95 %
+    plain: list[float] = []
+    bisect_rate(lambda r: plain.append(r) or r <= 1530.0, limit, steps=4, target=None)
+    assert plain == [800.0, 1600.0, 1200.0, 1400.0, 1500.0, 1550.0]
 
 
 def test_lost_slots_counts_whole_periods_from_the_histogram() -> None:
