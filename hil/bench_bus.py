@@ -104,6 +104,16 @@ def machine_lost_slots(loop: dict[str, Any], *, any_cpu: bool = False) -> int:
     return int(floor.get("lost_slots_any_cpu", floor.get("lost_slots", 0)) if any_cpu else floor.get("lost_slots", 0))
 
 
+def _floor_p99(loop: dict[str, Any]) -> str:
+    """The floor's own wake lateness beside the loop's, and the CPU time the hypervisor took (a
+    machine whose idle CPUs wake late fails every rate, and the log should say so)."""
+    floor = loop.get("cyclictest") or {}
+    parts = [f"cyclictest {floor['p99']:g} µs"] if isinstance(floor.get("p99"), (int, float)) else []
+    if loop.get("steal_share"):
+        parts.append(f"{loop['steal_share']:.1%} stolen")
+    return f" ({', '.join(parts)})" if parts else ""
+
+
 SCHEDULES = ("sequential", "overlapped")
 
 
@@ -173,7 +183,7 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
                 f"{'sustained' if t['sustained'] else 'NOT sustained'} (missed {t['missed']}/{t['cycles']}, "
                 f"missing frames {t['missing_frames']} ({t.get('commands_held', 0)} held), machine lost {t['machine_lost_slots']} slots "
                 f"({t['machine_lost_slots_any_cpu']} on any CPU), "
-                f"late p99 {t['late_us']['p99']} µs, stop {t['stop_reason']})")
+                f"late p99 {t['late_us']['p99']} µs{_floor_p99(t)}, stop {t['stop_reason']})")
             if t["sustained"]:
                 return True
         return False

@@ -72,8 +72,30 @@ def damon_monitors(root: Path = DAMON_ADMIN) -> list[dict[str, Any]]:
             out.append({"kdamond": int(kd.name), "pid": int(_read(str(kd / "pid")).strip() or 0) or None,
                         "operations": _read(str(ctx / "operations")).strip() or None,
                         "sample_us": int(sample) if sample.isdigit() else None,
-                        "paused": _read(str(ctx / "pause")).strip() == "Y"})
+                        "paused": _read(str(ctx / "pause")).strip() == "Y",
+                        # what it does to the regions it finds cold ("pageout": drops their pages,
+                        # which a process then faults back in from disk)
+                        "actions": [_read(str(a)).strip() for a in sorted((ctx / "schemes").glob("[0-9]*/action"))]})
     return out
+
+
+def cpu_times(stat: str | None = None) -> tuple[int, int] | None:
+    """(steal, total) clock ticks of all CPUs so far (/proc/stat's "cpu" line), or None."""
+    text = _read("/proc/stat") if stat is None else stat
+    for line in text.splitlines():
+        fields = line.split()
+        if fields and fields[0] == "cpu" and len(fields) >= 9:
+            ticks = [int(x) for x in fields[1:9]]  # user nice system idle iowait irq softirq steal
+            return ticks[7], sum(ticks)
+    return None
+
+
+def steal_share(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """Share of the CPUs' time the hypervisor gave to others between two cpu_times (a guest's
+    vCPUs that wait for a host CPU: every process here, the floor too, runs late meanwhile)."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1])
 
 
 def _read(path: str) -> str:

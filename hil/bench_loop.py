@@ -15,8 +15,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from hil.bench_common import (CYCLICTEST_INSTALL_HINT, Cyclictest, config_variant, loop_numbers, machine_info,
-                              ratio, run_hil, write_json)
+from hil.bench_common import (CYCLICTEST_INSTALL_HINT, Cyclictest, config_variant, cpu_times, loop_numbers,
+                              machine_info, ratio, run_hil, steal_share, write_json)
 from hil.stats import quota_hint
 
 #: the demo's config: CiA 402 at 1 kHz under the overlapped schedule (docs/performance.md)
@@ -56,8 +56,10 @@ def one_run(config: str, out: Path, *, duration_s: float, rate_hz: float, priori
             started.set()
             ct.start()
 
+    ticks = cpu_times()
     result = run_hil(config, out, duration_s=duration_s, priority=priority, cpu=cpu, on_cycle=on_cycle)
     loop = loop_numbers(result)
+    loop["steal_share"] = steal_share(ticks, cpu_times())
     floor = ct.result() if started.is_set() else None
     loop["cyclictest"] = floor
     ok = floor is not None and "error" not in floor
@@ -94,7 +96,8 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
             ct = r["cyclictest"] or {}
             log(f"    loop late p50/p99/p99.9/max {_fmt(r['late_us'])} µs, missed {r['missed']}/{r['cycles']}, "
                 f"missing frames {r['missing_frames']}; cyclictest {_fmt(ct) if 'p99' in ct else ct or '-'}; "
-                f"p99 ratio {_num(r['p99_ratio_to_cyclictest'])}")
+                f"p99 ratio {_num(r['p99_ratio_to_cyclictest'])}"
+                + (f"; {r['steal_share']:.1%} of the CPUs' time stolen by the hypervisor" if r.get("steal_share") else ""))
             if quota_like(r):
                 log(f"    {quota_hint(r['stalls'])}")
             if completed(r):
@@ -199,7 +202,8 @@ def print_loop_report(rep: dict[str, Any], log=print) -> None:
     for d in m.get("damon") or ():
         if not d["paused"] and d["sample_us"]:
             log(f"machine: the kernel's DAMON thread (kdamond.{d['kdamond']}) samples {d['operations']} every "
-                f"{d['sample_us'] / 1e6:g} s: on its CPU a SCHED_FIFO loop can wait for it (docs/performance.md)")
+                f"{d['sample_us'] / 1e6:g} s{' and applies ' + '/'.join(d['actions']) if d.get('actions') else ''}: "
+                "on its CPU a SCHED_FIFO loop can wait for it (docs/performance.md)")
     if rep.get("quota_like_runs"):
         n_runs = sum(len(v) for v in rep["runs"].values())
         log(f"machine: in {rep['quota_like_runs']} of {n_runs} runs the loop's stalls ended at one phase of the 100 ms "

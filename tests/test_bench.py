@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from hil.bench_bus import bisect_rate, bus_limit, cycle_frames, sustains
-from hil.bench_common import config_variant, dump_toml, histogram_percentiles, lost_slots
+from hil.bench_common import config_variant, cpu_times, dump_toml, histogram_percentiles, lost_slots, steal_share
 from hil.bench_loop import completed, quota_like
 from hil.cli import main
 from hil.config import load_config
@@ -111,6 +111,17 @@ def test_the_rate_search_probes_the_target_first_and_brackets_the_stack() -> Non
     assert plain == [800.0, 1600.0, 1200.0, 1400.0, 1500.0, 1550.0]
 
 
+def test_steal_is_the_share_of_cpu_time_the_hypervisor_took() -> None:
+    before = cpu_times("cpu  100 0 50 800 10 0 5 35 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n")
+    after = cpu_times("cpu  200 0 100 1500 10 0 5 185 0 0\n")
+    assert before == (35, 1000) and after == (185, 2000)  # guest ticks are not added twice
+    assert steal_share(before, after) == pytest.approx(0.15)
+    assert steal_share(None, after) is None and steal_share(after, after) is None
+    assert cpu_times("") is None
+    live = cpu_times()  # this machine's own /proc/stat, read the same way
+    assert live is not None and 0 <= live[0] <= live[1]
+
+
 def test_lost_slots_counts_whole_periods_from_the_histogram() -> None:
     hist = {30: 900, 999: 50, 1000: 3, 2500: 2, 9800: 1}
     assert lost_slots(hist, 1000, histogram_us=20000) == 3 + 2 * 2 + 9
@@ -158,6 +169,7 @@ def test_bench_bus_writes_the_report(tmp_path: Path) -> None:
     assert case["trials"] and all("sustained" in t for t in case["trials"])
     # the held-back commands are counted, and each is one of the missing frames at most
     assert all(0 <= t["commands_held"] <= t["missing_frames"] for t in case["trials"]), case["trials"]
+    assert all(t["steal_share"] is None or 0.0 <= t["steal_share"] <= 1.0 for t in case["trials"])
     assert 0.0 <= case["achieved_over_limit"] <= 1.0
     assert case["io_schedule"] == "overlapped" and set(case["schedules"]) == {"overlapped"}
 
@@ -208,8 +220,9 @@ def test_damon_monitors_are_read_from_the_kernels_admin_tree(tmp_path: Path) -> 
     put("0/contexts/0/operations", "paddr")
     put("0/contexts/0/pause", "N")
     put("0/contexts/0/monitoring_attrs/intervals/sample_us", "500000")
+    put("0/contexts/0/schemes/0/action", "pageout")
     put("1/state", "off")  # stopped: not listed
     put("1/contexts/0/operations", "vaddr")
     assert damon_monitors(tmp_path) == [{"kdamond": 0, "pid": 344, "operations": "paddr", "sample_us": 500000,
-                                         "paused": False}]
+                                         "paused": False, "actions": ["pageout"]}]
     assert damon_monitors(tmp_path / "absent") == []
