@@ -19,15 +19,7 @@ class BusOpenError(HilError):
     """A configured bus could not be opened; the message names it and the interface."""
 
 
-#: the name the controller's connection gives itself on a hub (its hello; the hub's stats)
-CONTROLLER_CLIENT = "controller"
-
-
-def open_bus(cfg: BusConfig, *, receive_own_messages: bool = False, role: str | None = None,
-             stamp_sends: bool = False) -> can.BusABC:
-    """The configured bus; on the userspace hub ``role`` names the connection and
-    ``stamp_sends`` hands it each frame's send time (virtual_bus.bus.HubBus), unless the
-    bus's own options say otherwise."""
+def open_bus(cfg: BusConfig, *, receive_own_messages: bool = False) -> can.BusABC:
     if cfg.channel == "auto":
         raise BusOpenError(f"bus {cfg.name}: channel 'auto' needs `hil demo` (or `hil bus`) to start a hub; "
                            f"give the hub socket path with --bus {cfg.name}=hilbus:PATH")
@@ -40,10 +32,6 @@ def open_bus(cfg: BusConfig, *, receive_own_messages: bool = False, role: str | 
             kwargs.setdefault("data_bitrate", cfg.data_bitrate)
     if cfg.interface == "socketcan":
         kwargs.setdefault("receive_own_messages", receive_own_messages)
-    if cfg.interface == "hilbus":
-        if role is not None:
-            kwargs.setdefault("name", role)
-        kwargs.setdefault("stamp_sends", stamp_sends)
     try:
         return can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as err:

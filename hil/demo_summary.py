@@ -9,7 +9,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hil.buses import CONTROLLER_CLIENT
 from hil.config import HilConfig
 from hil.stats import quota_hint, schedule_stalls
 
@@ -64,7 +63,6 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
     hub_loads = []
     hub_faults: dict[str, dict[str, int]] = {}
     answers: dict[str, dict[str, int]] = {}  # frames sent with a ready time (the emulated drives')
-    host_sends: dict[str, dict[str, int]] = {}  # the controller's, stamped at its send calls
     for b in cfg.buses:
         hub_stats = out / f"hub-{b.name}.json"
         if hub_stats.exists():
@@ -73,12 +71,10 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
                 hub_faults[b.name] = dict(stats.get("faults", {}))
             if "load" in stats and stats.get("timing") == "realtime":  # a virtual clock is always busy
                 hub_loads.append(stats["load"])
-                for c in stats.get("clients", ()):
-                    if c.get("ready_stamped"):
-                        into = host_sends if c.get("name") == CONTROLLER_CLIENT else answers
-                        acc = into.setdefault(b.name, {"stamped": 0, "late": 0})
-                        acc["stamped"] += c["ready_stamped"]
-                        acc["late"] += c.get("ready_late", 0)
+                stamped = sum(c.get("ready_stamped", 0) for c in stats.get("clients", ()))
+                if stamped:
+                    answers[b.name] = {"stamped": stamped,
+                                       "late": sum(c.get("ready_late", 0) for c in stats.get("clients", ()))}
     return {
         "robot": cfg.robot,
         "scenario": cfg.scenario.name,
@@ -92,8 +88,7 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
            "computed_before_sync": loop.get("computed_before_sync", 0)},
         "bus": {"load": bus["load"], "loads": bus.get("loads"), "frames_tx": bus["frames_tx"], "frames_rx": bus["frames_rx"],
                 "hub_load": hub_loads or None, "counters": bus.get("counters"),
-                "injected": hub_faults or None, "answers": answers or None,
-                "host_sends": host_sends or None},
+                "injected": hub_faults or None, "answers": answers or None},
         "stalls": stalls,
         "recording": recording,
         "recording_parts": rec.parts if rec is not None else [],
@@ -134,11 +129,6 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
             console.print(f"       {name}: {a['late']} of {a['stamped']} emulated answers reached the hub more than "
                           "a frame time after their modelled turnaround: there the plant emulator's own latency "
                           "set their place on the wire")
-    for name, a in (bus.get("host_sends") or {}).items():
-        if a["late"]:  # the hub read them more than a frame time after the send call
-            console.print(f"       {name}: {a['late']} of {a['stamped']} frames the controller sent reached the hub "
-                          "more than a frame time after its send call: there the hub's own latency set their place "
-                          "on the wire")
     for name, c in (bus.get("counters") or {}).items():
         if held := (c.get("extra") or {}).get("commands_held"):  # drivers.mit.accounting, "Behind schedule"
             console.print(f"       {name}: {held} command(s) held back while the loop was behind its schedule: those "

@@ -64,7 +64,7 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
     emulated = []
     try:
         for g in groups:
-            bus = open_bus(g.bus, role="plant")
+            bus = open_bus(g.bus)
             opened.append(bus)
             tx = SilenceableBus(bus)
             group = device_group(g, tx, lockstep=clock == "lockstep",

@@ -17,8 +17,7 @@ from controller.model import RobotModel
 from controller.registry import make_controller, params_dict
 from drivers.errors import DriveError
 from hil import keys
-from hil.buses import (CONTROLLER_CLIENT, BusOpenError, close_all, command_lag, group_joints, host_cyclic_bus,
-                       open_bus)
+from hil.buses import BusOpenError, close_all, command_lag, group_joints, host_cyclic_bus, open_bus
 from hil.config import HilConfig
 from hil.errors import HilError, StartFailed
 from hil.pacing import make_pacer, prepare_realtime
@@ -175,8 +174,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
     started = False
     try:
         for g in groups:
-            # the host's frames are on the hub's wire from its send call, as on a kernel bus
-            bus = open_bus(g.bus, role=CONTROLLER_CLIENT, stamp_sends=True)
+            bus = open_bus(g.bus)
             buses.append(bus)
             cyclic.append(host_cyclic_bus(g, bus, FrameCollector(g.bus_index, frames),
                                          io_schedule=cfg.controller.io_schedule,

@@ -48,7 +48,6 @@ def test_demo_json_has_the_documented_keys(cia402_demo: dict) -> None:
     assert result["loop"]["missing_frames"] == 0
     assert 0.5 < result["bus"]["load"] < 0.8  # SYNC + 3 x (4-byte RPDO + 8-byte TPDO) + TPDO2/10 at 1 Mbit/s
     assert result["bus"]["answers"] is None  # lockstep: the virtual clock ignores ready times
-    assert result["bus"]["host_sends"] is None  # nor does the controller send any there
     assert result["telemetry"] == "hil/@v1/arm3dof"
     assert Path(result["recording"]).exists()
     from virtual_bus import arm_native

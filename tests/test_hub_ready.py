@@ -131,33 +131,6 @@ def test_virtual_timing_ignores_ready_times(sock_dir: Path, buses: list[HubBus])
     assert b["ready_stamped"] == 0
 
 
-@pytest.mark.parametrize("timing_mode", ["realtime", "virtual"])
-def test_a_sender_that_stamps_its_sends_is_on_the_wire_from_its_send_call(
-        sock_dir: Path, buses: list[HubBus], timing_mode: str) -> None:
-    """HubBus(stamp_sends=True), the controller's: on a realtime hub each frame starts when it
-    was handed to the bus, as on a kernel bus, not when the hub process read it; a virtual hub
-    gets no stamps (it ignores them)."""
-    sock = str(sock_dir / "h.sock")
-    with Hub(sock, bitrate=BITRATE, timing=timing_mode):
-        host = open_bus(buses, sock, name="host", stamp_sends=True)
-        mon = open_bus(buses, sock, name="monitor")
-        before = time.time()
-        host.send(std(0x080))
-        after = time.time()
-        host.send_raw(wire.pack(std(0x081)))
-        seen = recv_n(mon, 2)
-        stats = {c["name"]: c for c in read_hub_stats(sock)["clients"]}["host"]
-    if timing_mode == "virtual":
-        assert stats["ready_stamped"] == 0
-        return
-    start = seen[0].timestamp - timing.frame_duration_s(seen[0], BITRATE)
-    assert before - EPOCH_RESOLUTION <= start <= after + EPOCH_RESOLUTION
-    # the second waited for the first to end: it starts at that end, right behind it
-    assert seen[1].timestamp - timing.frame_duration_s(seen[1], BITRATE) == pytest.approx(
-        seen[0].timestamp, abs=EPOCH_RESOLUTION)
-    assert (stats["ready_stamped"], stats["ready_late"]) == (2, 0)
-
-
 def test_control_messages_never_take_the_size_of_a_stamped_frame() -> None:
     sizes = {len(wire.encode_control({"op": "x" * k})) for k in range(120)}
     assert not sizes & wire.CLIENT_FRAME_SIZES

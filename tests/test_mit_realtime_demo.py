@@ -110,8 +110,6 @@ def test_mit_realtime_late_replies_cost_held_cycles_not_delay(tmp_path: Path) ->
     assert result["bus"]["injected"]["can0"]["delay_spikes"] > 0, result["bus"]["injected"]
     answers = result["bus"]["answers"]["can0"]  # every reply went out with its ready time
     assert answers["stamped"] >= result["bus"]["frames_rx"] > 0 and 0 <= answers["late"] <= answers["stamped"]
-    # and every frame the controller sent carried its send call's time (HubBus stamp_sends)
-    assert result["bus"]["host_sends"]["can0"]["stamped"] == result["bus"]["frames_tx"] > 0, result["bus"]
     assert result["loop"]["missing_frames"] > 0  # the spikes did make replies late
     # a late reply may make a cycle's feedback the answer to the command before last (the answer
     # to the last one had not come by the deadline); older only now and then, never for good.

@@ -42,7 +42,6 @@ _CAN_ERR_BUSOFF = 0x40
 _RX_CAN_SIZE, _RX_CANFD_SIZE = wire.RX_CAN_SIZE, wire.RX_CANFD_SIZE
 _BRS, _ESI, _ECHO = wire.CANFD_BRS, wire.CANFD_ESI, wire.RX_FLAG_ECHO
 _Message = can.Message
-_wall = time.time  # the clock of the hub's delivered timestamps in realtime timing
 _new_message = object.__new__
 #: A received frame becomes a can.Message without the keyword-argument constructor (~0.4 µs of
 #: ~0.7 µs): every slot set directly. Only where can.Message's slots are the ones set below.
@@ -70,13 +69,8 @@ class HubBus(can.BusABC):
 
     def __init__(self, channel: str | os.PathLike[str], *, receive_own_messages: bool = False,
                  can_filters: can.typechecking.CanFilters | None = None, fd: bool = False,
-                 connect_timeout: float = 5.0, name: str | None = None, stamp_sends: bool = False,
-                 **kwargs: Any) -> None:
+                 connect_timeout: float = 5.0, name: str | None = None, **kwargs: Any) -> None:
         """Connect to the hub listening at `channel` (a socket path).
-
-        `stamp_sends`: on a realtime hub, a frame sent without a ready time carries the time of
-        the send call as one, so the hub models it on the wire from when it was handed to the
-        bus, as a kernel CAN driver would, not from when the hub process woke to read it.
 
         :raises HubNotFoundError: (a can.CanInitializationError) nothing listens at channel.
         :raises HubInitError: the hub did not answer in connect_timeout, or cannot do CAN FD.
@@ -106,8 +100,6 @@ class HubBus(can.BusABC):
         self._rlist = [sock.fileno()]  # what recv() waits on (an int: no fileno() per wait)
         self.client_id = int(welcome.get("client_id", 0))
         self.hub_info = welcome
-        # virtual timing ignores ready times: stamp only where they are used
-        self._stamp_sends = bool(stamp_sends) and welcome.get("timing") == "realtime"
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self.channel_info = (f"hilbus {path} (client {self.client_id}, {welcome.get('bitrate')} "
                              f"bit/s, {welcome.get('timing')} timing)")
@@ -163,8 +155,7 @@ class HubBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None, *, ready_at: float | None = None) -> None:
         """Queue msg on this node's TX FIFO at the hub; `ready_at`: when it was ready, in the
-        clock of received timestamps (e.g. a request's timestamp plus a drive's turnaround;
-        the time of this call when opened with `stamp_sends`).
+        clock of received timestamps (e.g. a request's timestamp plus a drive's turnaround).
 
         :raises can.CanOperationError: bus shut down, FD frame on a classic bus, error frame.
         :raises HubTimeoutError: the transmit buffer stayed full for `timeout` seconds.
@@ -173,8 +164,6 @@ class HubBus(can.BusABC):
         """
         if self._closed:
             raise can.CanOperationError(f"{self.channel}: send on a bus that is shut down")
-        if ready_at is None and self._stamp_sends:
-            ready_at = _wall()
         if msg.is_fd and not self._fd:
             raise can.CanOperationError(f"{self.channel}: CAN FD frame on a classic bus "
                                         "(open HubBus with fd=True)")
@@ -198,8 +187,6 @@ class HubBus(can.BusABC):
         :raises can.CanOperationError: bus shut down, a size that is neither, FD on a classic bus.
         :raises HubTimeoutError, HubConnectionLost: as :meth:`send`.
         """
-        if ready_at is None and self._stamp_sends:
-            ready_at = _wall()
         if self._closed:
             raise can.CanOperationError(f"{self.channel}: send on a bus that is shut down")
         size = len(frame)
