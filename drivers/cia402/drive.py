@@ -26,6 +26,7 @@ import numpy as np
 from drivers.base import BusCounters, DriveLifecycle, DriveStatus, FrameSink
 from drivers.cia402 import codec
 from drivers.cia402.codec import CobBase, NmtCommand, NmtState
+from drivers.cia402.commissioning import SdoAccess
 from drivers.cia402.heartbeat import DEFAULT_HEARTBEAT_MS, HostHeartbeats
 from drivers.cia402.host_canopen import SDO_ATTEMPTS, DriveSdo, HostNetwork, HostNode
 from drivers.cia402.objects import DEFAULT_EDS_PATH, Cia402Joint
@@ -41,7 +42,7 @@ _KIND_TPDO1, _KIND_TPDO2, _KIND_EMCY, _KIND_HEARTBEAT, _KIND_SDO = range(5)
 
 
 
-class Cia402Bus:
+class Cia402Bus(SdoAccess):
     """CiA 402 CST drives on one CAN bus, run cyclically by the host loop (drivers.base.CyclicBus).
 
     heartbeat_ms: the drives' producer time 0x1017 (and the host's own period); heartbeat_timeout_ms:
@@ -194,23 +195,6 @@ class Cia402Bus:
 
     def _maybe_heartbeat(self) -> None:
         self._heartbeats.produce(self._send)
-
-    # --- SDO ---------------------------------------------------------------------------
-
-    def read_object(self, joint: int | str, index: int, subindex: int = 0) -> int:
-        """SDO upload (start-up / commissioning; not for the cyclic path)."""
-        return self._sdo[self._index(joint)].read(index, subindex)
-
-    def write_object(self, joint: int | str, index: int, subindex: int, value: int) -> None:
-        """SDO download (start-up / commissioning; not for the cyclic path)."""
-        self._sdo[self._index(joint)].write(index, subindex, value)
-
-    def _index(self, joint: int | str) -> int:
-        if isinstance(joint, int) and 0 <= joint < len(self._joints):
-            return joint
-        if joint in self.joint_names:
-            return self.joint_names.index(joint)  # type: ignore[arg-type]
-        raise DriveError(f"bus {self.name}: no joint {joint!r} (have {self.joint_names})")
 
     # --- start-up ----------------------------------------------------------------------
 
