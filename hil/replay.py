@@ -178,6 +178,9 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
     n = len(cfg.joints)
     groups = group_joints(cfg)
     lagged = {g.bus_index for g in groups if command_lag(g.protocol, schedule)}
+    # the buses whose commands the loop holds back when behind: the lagged MIT buses' motors
+    # that owe an answer, a CiA 402 bus's whole cycle (Cia402Bus.send_torques)
+    holding = lagged | {g.bus_index for g in groups if g.protocol == "cia402"}
     sent = np.zeros(n) if lagged else None  # a lagged bus's command frames carry the previous cycle's torque
     sides = [(g.bus_index, np.array(g.indices), Cia402Side(g) if g.protocol == "cia402" else MitSide(g))
              for g in groups]
@@ -198,7 +201,8 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
     last_frame_cycle = -1
     stopped = False  # at a missing cycle: the rest of the run is read for its completeness only
     # realtime, the last two cycles overran: the loop held back the commands of MIT motors that
-    # still owed their last answer (drivers.mit.accounting, "Behind schedule")
+    # still owed their last answer (drivers.mit.accounting, "Behind schedule") and a CiA 402
+    # bus's RPDOs (Cia402Bus.send_torques)
     last_overran = before_overran = False
     held = 0
     for window in stream.windows():
@@ -293,7 +297,7 @@ def _replay_stream(stream: RunStream, path: str, config: str | None, faults: tup
                 for local, i in enumerate(ix):
                     expected = side.encode(local, float(on_wire[i]))
                     got = commands.get(int(i))
-                    if got is None and behind and bus in lagged:
+                    if got is None and behind and bus in holding:
                         held += 1
                         continue
                     if got != expected:

@@ -337,7 +337,9 @@ class ControlLoop:
                 for bus in self.buses:
                     bus.begin_cycle()
                 res.computed_before_sync += 1
-            out.after_compute(self.tau_cmd)  # the lag-1 buses' frames encoded for the next deadline
+            # the lag-1 buses' frames encoded for the next deadline; behind schedule, the lag-0
+            # buses that can hold this cycle's commands back (never a stop's zero command)
+            out.after_compute(self.tau_cmd, behind=behind and not flags & FLAG_STOPPING)
             t_end = time.monotonic_ns()
             compute_ns = t_c1 - t_c0
             io_ns = (t_c0 - t_io0) + (t_end - t_c1) - waited_ns

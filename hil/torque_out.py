@@ -33,6 +33,8 @@ class TorqueOut:
         self._prepares = tuple(hasattr(self.buses[i], "prepare_torques") and hasattr(self.buses[i], "send_prepared")
                                for i in self.ahead)
         self._armed = False  # the ahead buses that prepare hold their next commands, encoded
+        #: per after bus: whether its send_torques can hold a cycle's commands back when behind
+        self._holds = tuple(getattr(self.buses[i], "holds_when_behind", False) is True for i in self.after)
 
     def reset(self) -> None:
         """A new run: nothing prepared yet (the first deadline encodes and sends)."""
@@ -50,10 +52,15 @@ class TorqueOut:
                 self.buses[i].send_torques(tau[self.index[i]])
         self._armed = False
 
-    def after_compute(self, tau: np.ndarray) -> None:
-        """The other buses' commands go out; the ahead buses' are encoded for the next deadline."""
-        for i in self.after:
-            self.buses[i].send_torques(tau[self.index[i]])
+    def after_compute(self, tau: np.ndarray, *, behind: bool = False) -> None:
+        """The other buses' commands go out; the ahead buses' are encoded for the next deadline.
+        ``behind``: the last two cycles overran; a bus that can (Cia402Bus.send_torques) holds
+        this cycle's commands back, so that its wire catches up at once."""
+        for i, holds in zip(self.after, self._holds):
+            if holds:
+                self.buses[i].send_torques(tau[self.index[i]], behind=behind)
+            else:
+                self.buses[i].send_torques(tau[self.index[i]])
         for i, prepares in zip(self.ahead, self._prepares):
             if prepares:
                 self.buses[i].prepare_torques(tau[self.index[i]])

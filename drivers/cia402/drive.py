@@ -41,7 +41,6 @@ __all__ = ["PDO_NOT_VALID", "SDO_ATTEMPTS", "SYNC_MODES", "Cia402Bus", "Cia402Jo
 _KIND_TPDO1, _KIND_TPDO2, _KIND_EMCY, _KIND_HEARTBEAT, _KIND_SDO = range(5)
 
 
-
 class Cia402Bus(SdoAccess):
     """CiA 402 CST drives on one CAN bus, run cyclically by the host loop (drivers.base.CyclicBus).
 
@@ -51,8 +50,8 @@ class Cia402Bus(SdoAccess):
     sync_counter: 0x1019, the SYNC counter that spreads the drives' TPDO2s (0: SYNC without counter).
     """
 
-    #: Per-transition timeout of the enable sequence (canopen p402 uses the same values).
-    # canopen p402 uses 0.4 s; a lost SDO answer on a noisy bus costs one sdo_timeout more
+    #: Per-transition timeout of the enable sequence (canopen p402's is 0.4 s; a lost SDO
+    #: answer on a noisy bus costs one sdo_timeout more)
     TIMEOUT_SWITCH_STATE_SINGLE = 2.0
     TIMEOUT_RESET_FAULT = 2.0
 
@@ -77,7 +76,8 @@ class Cia402Bus(SdoAccess):
         self._sync_producer = SyncProducer(sync_counter, bus=name)
         self.name = name
         self.joint_names = tuple(j.name for j in self._joints)
-        self.counters = BusCounters()
+        self.counters = BusCounters(extra={"commands_held": 0})
+        self._held_last = False  # the last send_torques held its RPDOs back (behind schedule)
         self._bus = bus
         self._sink = frame_sink
         self._heartbeat_ms = heartbeat_ms
@@ -336,15 +336,26 @@ class Cia402Bus(SdoAccess):
             velocity[i] = scaling.counts_to_rad(self._velocity[i])
             torque[i] = scaling.permille_to_torque(self._torque[i])
 
-    def send_torques(self, torque: Sequence[float] | np.ndarray) -> None:
-        """One RPDO1 per joint: controlword 0x0F + saturated per-mille torque (0 unless ACTIVE)."""
+    holds_when_behind = True  # send_torques takes ``behind`` (hil.torque_out.TorqueOut)
+
+    def send_torques(self, torque: Sequence[float] | np.ndarray, *, behind: bool = False) -> None:
+        """One RPDO1 per joint: controlword 0x0F + saturated per-mille torque (0 unless ACTIVE).
+        ``behind`` (two overruns in a row, hil.supervisor.behind_schedule): held back instead,
+        never two cycles in a row, so a backlog drains at once, not by the period's slack per
+        cycle; each drive keeps its latched command a period more (its RPDO watchdog 0x1400:5
+        is many periods). Counted per frame in ``counters.extra["commands_held"]``."""
         if not self._active:
             raise DriveError(f"bus {self.name}: send_torques() while not active (start() first; stop() ends it)")
-        for i, joint in enumerate(self._joints):
-            permille = 0
-            if self._status[i].lifecycle == DriveLifecycle.ACTIVE:
-                permille = codec.torque_permille(float(torque[i]), joint.scaling, joint.max_torque_permille)
-            self._send(self._rpdo_ids[i], codec.encode_rpdo1(Controlword.ENABLE_OPERATION, permille))
+        if behind and not self._held_last:
+            self._held_last = True
+            self.counters.extra["commands_held"] += len(self._joints)
+        else:
+            self._held_last = False
+            for i, joint in enumerate(self._joints):
+                permille = 0
+                if self._status[i].lifecycle == DriveLifecycle.ACTIVE:
+                    permille = codec.torque_permille(float(torque[i]), joint.scaling, joint.max_torque_permille)
+                self._send(self._rpdo_ids[i], codec.encode_rpdo1(Controlword.ENABLE_OPERATION, permille))
         if self._pipelined:
             self._sync()  # the drives latch these commands at this SYNC and sample for the next cycle
 
