@@ -130,9 +130,9 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
                           "a frame time after their modelled turnaround: there the plant emulator's own latency "
                           "set their place on the wire")
     for name, c in (bus.get("counters") or {}).items():
-        if held := (c.get("extra") or {}).get("commands_held"):  # drivers.mit.accounting, "Behind schedule"
+        if held := (c.get("extra") or {}).get("commands_held"):  # MIT: drivers.mit.accounting; CiA: Cia402Bus
             console.print(f"       {name}: {held} command(s) held back while the loop was behind its schedule: those "
-                          "motors kept their last command a period more and the wire caught up")
+                          "joints kept their last command a period more and the wire caught up")
     plant = result.get("plant") or {}
     if "plant_backend" in plant:  # the emulated arm's integration (absent on real drives)
         console.print(f"plant  {plant['integrator'].upper()} at {plant['substep_s'] * 1e3:g} ms on its "
