@@ -181,7 +181,7 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
             trials.append(t)
             log(f"    {tag}: {rate:7.0f} Hz ({rate / limit:5.1%} of the limit): "
                 f"{'sustained' if t['sustained'] else 'NOT sustained'} (missed {t['missed']}/{t['cycles']}, "
-                f"missing frames {t['missing_frames']} ({t.get('commands_held', 0)} held), machine lost {t['machine_lost_slots']} slots "
+                f"missing frames {t['missing_frames']}, commands held {t.get('commands_held', 0)}, machine lost {t['machine_lost_slots']} slots "
                 f"({t['machine_lost_slots_any_cpu']} on any CPU), "
                 f"late p99 {t['late_us']['p99']} µs{_floor_p99(t)}, stop {t['stop_reason']})")
             if t["sustained"]:
