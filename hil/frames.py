@@ -135,3 +135,10 @@ class FrameBuffer:
     def reset(self, cycle: int) -> None:
         self.count = 0
         self.cycle = cycle
+
+    def after_last_cycle(self) -> None:
+        """Tag what follows the last cycle (the stop sequence) with the seq after it: no recorded
+        cycle then carries frames that are not its own (one that held its commands back while
+        behind schedule has none, and the replay must not take the stop's for them)."""
+        self.flush()
+        self.cycle += 1

@@ -238,6 +238,7 @@ def run_service(cfg: HilConfig, opts: RunOptions) -> int:
             exit_code = EXIT_START_FAILED
             start_error = err
     finally:
+        frames.after_last_cycle()
         for c in cyclic:
             try:
                 c.stop()

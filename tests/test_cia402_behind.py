@@ -98,12 +98,12 @@ def test_torque_out_hands_behind_only_to_buses_that_hold(started) -> None:
 
 
 def held_rpdos(recording: str) -> tuple[int, list[int]]:
-    """RPDO1 frames missing from the wire in the cycles between the first and the last (those
-    carry the start-up and the stop), and the cycles missing some that did not follow two
-    overruns in a row, or came right after another such cycle."""
+    """RPDO1 frames missing from the wire in the cycles after the first (it carries the
+    start-up's; the stop's follow the last cycle), and the cycles missing some that did not
+    follow two overruns in a row, or came right after another such cycle."""
     rec = read_recording(recording)
     tx = rec.frames[(rec.frames["tx"] == 1) & np.isin(rec.frames["can_id"], RPDO1)]
-    per_cycle = np.bincount(tx["cycle"].astype(np.int64), minlength=rec.cycles.size)[1:rec.cycles.size - 1]
+    per_cycle = np.bincount(tx["cycle"].astype(np.int64), minlength=rec.cycles.size)[1:rec.cycles.size]
     short = np.flatnonzero(per_cycle < len(RPDO1)) + 1
     overrun = rec.cycles["overrun"].astype(bool)
     unexplained = [int(k) for k in short if k < 3 or not (overrun[k - 1] and overrun[k - 2]) or k - 1 in short]

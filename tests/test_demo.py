@@ -84,6 +84,20 @@ def test_recording_has_every_cycle_and_every_frame(cia402_demo: dict) -> None:
     assert last_rpdo["dlc"] == 4
 
 
+def test_the_stop_sequence_follows_the_last_cycle(cia402_demo: dict) -> None:
+    """The stop's frames (zero torque, disable: controlwords 0x06 then 0x00) carry the seq after
+    the last cycle's, so every recorded cycle's frames are its own (a cycle that held its
+    commands back while behind schedule has none, and the replay must see that)."""
+    frames = read_recording(cia402_demo["recording"]).frames
+    rpdo = frames[(frames["tx"] == 1) & np.isin(frames["can_id"], (0x201, 0x202, 0x203))]
+    controlword = rpdo["data"][:, 0].astype(int) | rpdo["data"][:, 1].astype(int) << 8
+    after = rpdo["cycle"] == CYCLES
+    assert set(controlword[after]) >= {0x06, 0x00}, controlword[after]
+    cyclic = (rpdo["cycle"] >= 1) & (rpdo["cycle"] < CYCLES)
+    assert set(controlword[cyclic]) == {0x0F}  # enable operation: the cycles' own commands only
+    assert np.all(np.diff(frames["cycle"].astype(np.int64)) >= 0)  # in cycle order, still
+
+
 def test_metrics_in_json_come_from_the_recording(cia402_demo: dict) -> None:
     from controller.metrics import compute_metrics
 

@@ -70,13 +70,13 @@ def answered_commands(result: dict, config: Path, lags: tuple[int, ...]) -> np.n
 
 
 def held_commands(result: dict, config: Path) -> tuple[int, list[int]]:
-    """Command frames missing from the wire, from the second cycle to the one before last (the
-    first and the last carry the start-up and stop frames too), and the cycles they were
-    missing in that did not follow two overruns: a loop on schedule holds back nothing."""
+    """Command frames missing from the wire in the cycles after the first (it carries the
+    start-up's; the stop's follow the last cycle), and the cycles they were missing in that
+    did not follow two overruns: a loop on schedule holds back nothing."""
     rec = read_recording(result["recording"])
     ids = [m.motor_id for m in mit_motors(group_joints(load_config(config))[0])]
     tx = rec.frames[(rec.frames["tx"] == 1) & np.isin(rec.frames["can_id"], ids)]
-    per_cycle = np.bincount(tx["cycle"].astype(np.int64), minlength=rec.cycles.size)[1:rec.cycles.size - 1]
+    per_cycle = np.bincount(tx["cycle"].astype(np.int64), minlength=rec.cycles.size)[1:rec.cycles.size]
     short = np.flatnonzero(per_cycle < len(ids)) + 1
     overrun = rec.cycles["overrun"].astype(bool)
     unexplained = [int(k) for k in short if k < 3 or not (overrun[k - 1] and overrun[k - 2])]
