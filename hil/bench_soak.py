@@ -139,8 +139,10 @@ def check_sequences(path: str | os.PathLike[str]) -> dict[str, Any]:
         part = next_part
     counts = {topic: expect[topic] for topic in CYCLE_TOPICS}
     cycles = counts["/timing"]
+    # the stop sequence's frames carry the seq after the last cycle (hil.frames.FrameBuffer.after_last_cycle)
+    stop_tag = 1 if frame_cycles_seen and frame_last == cycles else 0
     contiguous = (not any(gaps.values()) and len(set(counts.values())) == 1 and frame_backwards == 0
-                  and frame_cycles_seen == cycles and complete and not error)
+                  and frame_cycles_seen - stop_tag == cycles and complete and not error)
     return {"contiguous": contiguous, "complete": complete, "cycles": cycles, "counts": counts, "gaps": gaps,
             "first_gap": first_gap or None, "frames": frame_count, "frame_cycles": frame_cycles_seen,
             "frame_seq_backwards": frame_backwards, "error": error, "parts": parts}
