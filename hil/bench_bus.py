@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NamedTuple
 
 from hil.bench_common import Cyclictest, config_variant, machine_info, write_json
@@ -104,7 +104,7 @@ def machine_lost_slots(loop: dict[str, Any], *, any_cpu: bool = False) -> int:
     return int(floor.get("lost_slots_any_cpu", floor.get("lost_slots", 0)) if any_cpu else floor.get("lost_slots", 0))
 
 
-def _floor_p99(loop: dict[str, Any]) -> str:
+def _machine_note(loop: dict[str, Any]) -> str:
     """The floor's own wake lateness beside the loop's, and the CPU time the hypervisor took (a
     machine whose idle CPUs wake late fails every rate, and the log should say so)."""
     floor = loop.get("cyclictest") or {}
@@ -151,8 +151,8 @@ def bisect_rate(passes: Callable[[float], bool], limit: float, *, steps: int,
             break
     if lo > 0 and passes(hi):
         return hi, hi
+    aim = None if target is None else target * limit
     for step in range(steps):
-        aim = None if target is None else target * limit
         mid = aim if step == 0 and aim is not None and lo < aim < hi else (lo + hi) / 2
         if passes(mid):
             lo = mid
@@ -183,7 +183,7 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
                 f"{'sustained' if t['sustained'] else 'NOT sustained'} (missed {t['missed']}/{t['cycles']}, "
                 f"missing frames {t['missing_frames']}, commands held {t.get('commands_held', 0)}, machine lost {t['machine_lost_slots']} slots "
                 f"({t['machine_lost_slots_any_cpu']} on any CPU), "
-                f"late p99 {t['late_us']['p99']} µs{_floor_p99(t)}, stop {t['stop_reason']})")
+                f"late p99 {t['late_us']['p99']} µs{_machine_note(t)}, stop {t['stop_reason']})")
             if t["sustained"]:
                 return True
         return False

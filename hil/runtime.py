@@ -258,8 +258,7 @@ class ControlLoop:
         # SYNC's answers) and compute; SYNC and the commands then go out back to back on it
         lead_ns = int(self.compute_lead * period_ns) if self._sync_last else 0
         # realtime: the last two cycles overran their period, so the wire's backlog is not
-        # draining by itself; at the next deadline the buses hold back commands to motors that
-        # still owe their last answer (drivers.mit.accounting)
+        # draining by itself; the buses then hold back commands (hil.supervisor.behind_schedule)
         behind = overran = False  # overran: the last cycle did
         while not self.stop_requested and (n_cycles is None or k < n_cycles):
             # an answer that was late for the last cycle's compute is taken after its SYNC, so this

@@ -24,9 +24,9 @@ MAX_STEP_PERIODS = 2
 
 def behind_schedule(last_overran: bool, before_overran: bool) -> bool:
     """Whether the next deadline finds the loop behind: its last two cycles overran, so the
-    wire's backlog is not draining by itself and the MIT buses hold back commands to motors
-    that still owe their last answer (drivers.mit.accounting). The loop and replay both decide
-    with this function."""
+    wire's backlog is not draining by itself; the MIT buses then hold back commands to motors
+    that still owe their last answer (drivers.mit.accounting), a CiA 402 bus that cycle's
+    RPDOs (Cia402Bus.send_torques). The loop and replay both decide with this function."""
     return last_overran and before_overran
 
 
