@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 
 from hil.bench_common import Cyclictest, config_variant, machine_info, write_json
 from hil.bench_loop import DEFAULT_PRIORITY, default_cpu, one_run
+from hil.bench_waits import waits_note
 from hil.config import HilConfig, load_config
 from virtual_bus.timing import duration_s, phase_bits
 
@@ -183,7 +184,7 @@ def search_rate(config: str, root: Path, *, duration_s: float, steps: int, prior
                 f"{'sustained' if t['sustained'] else 'NOT sustained'} (missed {t['missed']}/{t['cycles']}, "
                 f"missing frames {t['missing_frames']}, commands held {t.get('commands_held', 0)}, machine lost {t['machine_lost_slots']} slots "
                 f"({t['machine_lost_slots_any_cpu']} on any CPU), "
-                f"late p99 {t['late_us']['p99']} µs{_machine_note(t)}, stop {t['stop_reason']})")
+                f"late p99 {t['late_us']['p99']} µs{_machine_note(t)}, stop {t['stop_reason']}{waits_note(t.get('cpu_waits'))})")
             if t["sustained"]:
                 return True
         return False

@@ -17,6 +17,7 @@ from typing import Any
 
 from hil.bench_common import (CYCLICTEST_INSTALL_HINT, Cyclictest, config_variant, cpu_times, loop_numbers,
                               machine_info, ratio, run_hil, steal_share, write_json)
+from hil.bench_waits import CpuWaits, waits_note
 from hil.stats import quota_hint
 
 #: the demo's config: CiA 402 at 1 kHz under the overlapped schedule (docs/performance.md)
@@ -50,17 +51,24 @@ def one_run(config: str, out: Path, *, duration_s: float, rate_hz: float, priori
     ct_seconds = max(0.5, duration_s - START_AFTER_CYCLES / rate_hz - 0.3)
     ct = Cyclictest(interval_us=interval_us, duration_s=ct_seconds, priority=ct_priority, cpu=cpu, every_cpu=every_cpu)
     started = threading.Event()
+    waits = CpuWaits()  # each process's wait for a CPU over the same window as the floor's
 
     def on_cycle(done: int) -> None:
-        if with_cyclictest and done >= START_AFTER_CYCLES and not started.is_set():
+        if done >= START_AFTER_CYCLES and not started.is_set():
             started.set()
-            ct.start()
+            waits.start()
+            if with_cyclictest:
+                ct.start()
+        else:
+            waits.sample()
 
     ticks = cpu_times()
-    result = run_hil(config, out, duration_s=duration_s, priority=priority, cpu=cpu, on_cycle=on_cycle)
+    result = run_hil(config, out, duration_s=duration_s, priority=priority, cpu=cpu, on_cycle=on_cycle,
+                     on_started=waits.watch)
     loop = loop_numbers(result)
     loop["steal_share"] = steal_share(ticks, cpu_times())
-    floor = ct.result() if started.is_set() else None
+    loop["cpu_waits"] = waits.result()
+    floor = ct.result() if started.is_set() and with_cyclictest else None
     loop["cyclictest"] = floor
     ok = floor is not None and "error" not in floor
     loop["p99_ratio_to_cyclictest"] = ratio(loop["late_us"]["p99"], floor["p99"]) if ok else None
@@ -97,7 +105,8 @@ def bench_loop(*, config: str = DEFAULT_CONFIG, duration_s: float = 15.0, rate_h
             log(f"    loop late p50/p99/p99.9/max {_fmt(r['late_us'])} µs, missed {r['missed']}/{r['cycles']}, "
                 f"missing frames {r['missing_frames']}; cyclictest {_fmt(ct) if 'p99' in ct else ct or '-'}; "
                 f"p99 ratio {_num(r['p99_ratio_to_cyclictest'])}"
-                + (f"; {r['steal_share']:.1%} of the CPUs' time stolen by the hypervisor" if r.get("steal_share") else ""))
+                + (f"; {r['steal_share']:.1%} of the CPUs' time stolen by the hypervisor" if r.get("steal_share") else "")
+                + waits_note(r.get("cpu_waits")))
             if quota_like(r):
                 log(f"    {quota_hint(r['stalls'])}")
             if completed(r):

@@ -3,8 +3,8 @@ benchmarks measure, they do not pass or fail on a shared machine's speed."""
 from __future__ import annotations
 
 import dataclasses
-
 import json
+import os
 import tomllib
 from pathlib import Path
 
@@ -13,6 +13,7 @@ import pytest
 from hil.bench_bus import bisect_rate, bus_limit, cycle_frames, sustains
 from hil.bench_common import config_variant, cpu_times, dump_toml, histogram_percentiles, lost_slots, steal_share
 from hil.bench_loop import completed, quota_like
+from hil.bench_waits import process_schedstat
 from hil.cli import main
 from hil.config import load_config
 
@@ -156,6 +157,18 @@ def test_bench_loop_writes_the_report(tmp_path: Path) -> None:
         quota_like(r) for r in rep["runs"]["on"] + rep["runs"]["off"])
     assert run["busy_us"]["p99"] >= run["compute_us"]["p99"] > 0  # the whole cycle holds its compute
     assert set(run["late_us"]) == {"p50", "p99", "p999", "max"}
+    assert_cpu_waits(run["cpu_waits"])
+
+
+def assert_cpu_waits(waits: dict | None) -> None:
+    """A run's CPU waits (hil.bench_waits): each of its processes ran and was measured."""
+    if process_schedstat(os.getpid()) is None:
+        assert waits is None  # a kernel without schedstats: nothing to report
+        return
+    assert waits is not None and {"controller", "plant", "hub-can0", "recorder"} <= set(waits), waits
+    for name in ("controller", "plant", "hub-can0", "recorder"):
+        w = waits[name]
+        assert w["run_ms"] > 0 and w["window_s"] > 0 and 0.0 <= w["waited_share"] <= 1.0, (name, w)
 
 
 def test_bench_bus_writes_the_report(tmp_path: Path) -> None:
@@ -170,6 +183,8 @@ def test_bench_bus_writes_the_report(tmp_path: Path) -> None:
     # the held-back commands are counted, and each is one of the missing frames at most
     assert all(0 <= t["commands_held"] <= t["missing_frames"] for t in case["trials"]), case["trials"]
     assert all(t["steal_share"] is None or 0.0 <= t["steal_share"] <= 1.0 for t in case["trials"])
+    for t in case["trials"]:
+        assert_cpu_waits(t["cpu_waits"])
     assert 0.0 <= case["achieved_over_limit"] <= 1.0
     assert case["io_schedule"] == "overlapped" and set(case["schedules"]) == {"overlapped"}
 

@@ -1,0 +1,163 @@
+"""How long each process of a benchmarked HIL run waited for a CPU, from the kernel's schedstat.
+
+Why: cyclictest, the benches' floor, says what the machine takes from a thread that only
+sleeps and wakes. The HIL's own real-time processes (loop, hub, plant) also wait for each
+other on two CPUs, for the recorder's and kernel threads' system calls (a kernel built with
+``preempt=none`` switches only at their scheduling points: kdamond on this VM), and for vCPUs
+the host took away. ``/proc/<pid>/task/<tid>/schedstat`` counts, per thread, the ns it ran and
+the ns it was runnable but waited for a CPU (run_delay): each process's wait over the measured
+window is what a core of its own would give back, measured in the same run.
+"""
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Mapping
+from typing import Any
+
+#: kernel threads whose CPU time a report shows: the platform's DAMON monitor, which runs for
+#: hundreds of µs between scheduling points (docs/performance.md, "What PREEMPT_RT ... change")
+KERNEL_THREADS = ("kdamond",)
+
+Schedstat = tuple[int, int, int]  # (ns on a CPU, ns runnable but waiting for one, time slices)
+
+
+def parse_schedstat(text: str) -> Schedstat | None:
+    """The three fields of a schedstat file, or None if it is not one."""
+    fields = text.split()
+    if len(fields) < 3:
+        return None
+    try:
+        run_ns, wait_ns, slices = (int(x) for x in fields[:3])
+    except ValueError:
+        return None
+    return run_ns, wait_ns, slices
+
+
+def process_schedstat(pid: int, *, proc: str = "/proc") -> Schedstat | None:
+    """The sums over a process's threads, or None once it is gone (or without schedstats)."""
+    total, seen = [0, 0, 0], False
+    try:
+        tids = os.listdir(f"{proc}/{pid}/task")
+    except OSError:
+        return None
+    for tid in tids:
+        try:
+            with open(f"{proc}/{pid}/task/{tid}/schedstat") as f:
+                stat = parse_schedstat(f.read())
+        except OSError:
+            continue  # a thread that just ended
+        if stat is not None:
+            seen = True
+            for i, v in enumerate(stat):
+                total[i] += v
+    return (total[0], total[1], total[2]) if seen else None
+
+
+def children_of(pid: int, *, proc: str = "/proc") -> list[int]:
+    """The processes `pid`'s threads started (the kernel's children lists)."""
+    found: list[int] = []
+    try:
+        tids = os.listdir(f"{proc}/{pid}/task")
+    except OSError:
+        return found
+    for tid in tids:
+        try:
+            with open(f"{proc}/{pid}/task/{tid}/children") as f:
+                found += [int(x) for x in f.read().split()]
+        except (OSError, ValueError):
+            continue
+    return found
+
+
+def kernel_threads(prefixes: tuple[str, ...] = KERNEL_THREADS, *, proc: str = "/proc") -> dict[str, int]:
+    """name -> pid of the running kernel threads whose name starts with one of `prefixes`."""
+    found: dict[str, int] = {}
+    try:
+        entries = os.listdir(proc)
+    except OSError:
+        return found
+    for entry in entries:
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"{proc}/{entry}/comm") as f:
+                name = f.read().strip()
+        except OSError:
+            continue
+        if name.startswith(prefixes):
+            found[name] = int(entry)
+    return found
+
+
+class CpuWaits:
+    """The CPU waits of a run's processes over a window: ``watch`` them, ``start`` the window
+    (the first reading), ``sample`` as the run goes (the last reading before they exit ends it),
+    then ``result``. A process first read after the start is measured from that reading."""
+
+    def __init__(self, *, proc: str = "/proc") -> None:
+        self._proc = proc
+        self._pids: dict[str, int] = {}
+        self._first: dict[str, tuple[float, Schedstat]] = {}
+        self._last: dict[str, tuple[float, Schedstat]] = {}
+        self._started = False
+
+    def watch(self, pids: Mapping[str, int]) -> None:
+        """Processes to measure, by name (a name seen again is replaced)."""
+        self._pids.update(pids)
+
+    def start(self) -> None:
+        """Open the window: kernel threads and the controller's recorder are looked up now."""
+        self._pids.update({name: pid for name, pid in kernel_threads(proc=self._proc).items()})
+        controller = self._pids.get("controller")
+        if controller is not None:
+            for child in children_of(controller, proc=self._proc):
+                if self._is_recorder(child):
+                    self._pids.setdefault("recorder", child)
+        self._started = True
+        self.sample()
+
+    def _is_recorder(self, pid: int) -> bool:
+        """Whether a child of the controller is its record sink (``python -m hil.sink``), not,
+        say, multiprocessing's resource tracker."""
+        try:
+            with open(f"{self._proc}/{pid}/cmdline", "rb") as f:
+                return b"hil.sink" in f.read().split(b"\0")
+        except OSError:
+            return False
+
+    def sample(self) -> None:
+        """One reading of every process still there (a no-op before start)."""
+        if not self._started:
+            return
+        now = time.monotonic()
+        for name, pid in self._pids.items():
+            stat = process_schedstat(pid, proc=self._proc)
+            if stat is None:
+                continue
+            self._first.setdefault(name, (now, stat))
+            self._last[name] = (now, stat)
+
+    def result(self) -> dict[str, dict[str, Any]] | None:
+        """name -> {window_s, run_ms, waited_ms, waited_share (of the window), slices}; None
+        if nothing was read twice (no schedstats here, or the run ended before the window)."""
+        out: dict[str, dict[str, Any]] = {}
+        for name, (t0, first) in self._first.items():
+            t1, last = self._last[name]
+            window = t1 - t0
+            if window <= 0:
+                continue
+            run_ns, wait_ns, slices = (b - a for a, b in zip(first, last))
+            out[name] = {"window_s": round(window, 3), "run_ms": round(run_ns / 1e6, 3),
+                         "waited_ms": round(wait_ns / 1e6, 3), "waited_share": wait_ns / 1e9 / window,
+                         "slices": slices}
+        return out or None
+
+
+def waits_note(waits: Mapping[str, Mapping[str, Any]] | None) -> str:
+    """One log phrase: each process's wait for a CPU, and the kernel threads' CPU time."""
+    if not waits:
+        return ""
+    kernel = [f"{n} ran {w['run_ms']:.0f} ms" for n, w in waits.items() if n.startswith(KERNEL_THREADS)]
+    ours = [f"{n} {w['waited_share']:.1%}" for n, w in waits.items() if not n.startswith(KERNEL_THREADS)]
+    return "; waited for a CPU: " + ", ".join(ours) + (f" ({', '.join(kernel)})" if kernel else "")
