@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 
 from hil.bench_common import Cyclictest, config_variant, machine_info, write_json
 from hil.bench_loop import DEFAULT_PRIORITY, default_cpu, one_run
-from hil.bench_waits import waits_note
+from hil.cpu_waits import waits_note
 from hil.config import HilConfig, load_config
 from virtual_bus.timing import duration_s, phase_bits
 

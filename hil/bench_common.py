@@ -296,8 +296,8 @@ def histogram_percentiles(hist: Mapping[int, int], *, max_us: float) -> dict[str
 # --- one HIL run --------------------------------------------------------------------------
 
 def run_hil(config_path: str, out_dir: str | Path, *, duration_s: float, clock: str = "realtime",
-            priority: int = 0, cpu: int | None = None, on_cycle: Callable[[int], None] | None = None,
-            on_started: Callable[[dict[str, int]], None] | None = None) -> dict[str, Any]:
+            priority: int = 0, cpu: int | None = None,
+            on_cycle: Callable[[int], None] | None = None) -> dict[str, Any]:
     """One `hil demo` run, quietly; the demo result plus the controller's own loop summary.
 
     priority: the loop's SCHED_FIFO priority; the demo gives the hub and plant 10 less (the
@@ -311,7 +311,7 @@ def run_hil(config_path: str, out_dir: str | Path, *, duration_s: float, clock: 
     cfg = load_config(config_path)
     out = Path(out_dir)
     opts = DemoOptions(clock=clock, duration_s=duration_s, out_dir=str(out), priority=priority, cpu=cpu,
-                       on_cycle=on_cycle, on_started=on_started)
+                       on_cycle=on_cycle)
     result = run_demo(cfg, opts, console=Console(stderr=True, quiet=True))
     result["emulator_priority"] = {"priority": max(0, priority - 10)}
     summary_path = out / "controller.json"

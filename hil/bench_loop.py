@@ -17,14 +17,14 @@ from typing import Any
 
 from hil.bench_common import (CYCLICTEST_INSTALL_HINT, Cyclictest, config_variant, cpu_times, loop_numbers,
                               machine_info, ratio, run_hil, steal_share, write_json)
-from hil.bench_waits import CpuWaits, waits_note
+from hil.cpu_waits import WINDOW_AFTER_CYCLES, waits_note
 from hil.stats import quota_hint
 
 #: the demo's config: CiA 402 at 1 kHz under the overlapped schedule (docs/performance.md)
 DEFAULT_CONFIG = str(Path(__file__).resolve().parent.parent / "configs" / "arm3dof.toml")
 DEFAULT_PRIORITY = 80
 #: cyclictest starts after this many reported cycles (the loop is then in steady state)
-START_AFTER_CYCLES = 100
+START_AFTER_CYCLES = WINDOW_AFTER_CYCLES  # the floor's window is the CPU waits' (hil.cpu_waits)
 #: a run that ended before its schedule (a safety stop after a host stall) is run again this
 #: many times; its numbers describe a few cycles, not the configuration, and would make the
 #: on/off comparison meaningless
@@ -51,24 +51,19 @@ def one_run(config: str, out: Path, *, duration_s: float, rate_hz: float, priori
     ct_seconds = max(0.5, duration_s - START_AFTER_CYCLES / rate_hz - 0.3)
     ct = Cyclictest(interval_us=interval_us, duration_s=ct_seconds, priority=ct_priority, cpu=cpu, every_cpu=every_cpu)
     started = threading.Event()
-    waits = CpuWaits()  # each process's wait for a CPU over the same window as the floor's
 
     def on_cycle(done: int) -> None:
-        if done >= START_AFTER_CYCLES and not started.is_set():
+        if with_cyclictest and done >= START_AFTER_CYCLES and not started.is_set():
             started.set()
-            waits.start()
-            if with_cyclictest:
-                ct.start()
-        else:
-            waits.sample()
+            ct.start()
 
     ticks = cpu_times()
-    result = run_hil(config, out, duration_s=duration_s, priority=priority, cpu=cpu, on_cycle=on_cycle,
-                     on_started=waits.watch)
+    result = run_hil(config, out, duration_s=duration_s, priority=priority, cpu=cpu, on_cycle=on_cycle)
     loop = loop_numbers(result)
     loop["steal_share"] = steal_share(ticks, cpu_times())
-    loop["cpu_waits"] = waits.result()
-    floor = ct.result() if started.is_set() and with_cyclictest else None
+    # each process's wait for a CPU, measured by the demo over the same window as the floor's
+    loop["cpu_waits"] = result.get("cpu_waits")
+    floor = ct.result() if started.is_set() else None
     loop["cyclictest"] = floor
     ok = floor is not None and "error" not in floor
     loop["p99_ratio_to_cyclictest"] = ratio(loop["late_us"]["p99"], floor["p99"]) if ok else None

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 from hil.config import HilConfig
+from hil.cpu_waits import CpuWaits
 from hil.demo_summary import demo_result, killed_summary
 from hil.errors import HilError
 from hil.procs import Child
@@ -213,9 +214,12 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             run_args += ["--cpu", str(cpu)]
         ctrl = Child.python("controller", "hil.cli", run_args, log_path=str(logs / "controller.log"))
         children.append(ctrl)
+        hubs = {f"hub-{c.name.split(' ', 1)[1]}": c.proc.pid for c in children if c.name.startswith("hub ")}
+        pids = {"controller": ctrl.proc.pid, "plant": plant.proc.pid, **hubs}
+        waits = CpuWaits()  # what each process waited for a CPU (the summary's cpu line)
+        waits.watch(pids)
         if opts.on_started is not None:
-            hubs = {f"hub-{c.name.split(' ', 1)[1]}": c.proc.pid for c in children if c.name.startswith("hub ")}
-            opts.on_started({"controller": ctrl.proc.pid, "plant": plant.proc.pid, **hubs})
+            opts.on_started(pids)
         total = int(round(opts.duration_s * cfg.controller.rate_hz))
         with Progress(TextColumn(f"[bold]{cfg.robot}[/] {opts.clock}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
                       TextColumn("{task.fields[status]}"), TimeRemainingColumn(), console=console, transient=True) as bar:
@@ -225,6 +229,7 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
                 if line.startswith("PROGRESS "):
                     done = int(line.split()[1])
                     bar.update(task, completed=done, status=f"cycle {done}")
+                    waits.at_cycle(done)
                     if opts.on_cycle is not None:
                         opts.on_cycle(done)
                     injector.at(done / cfg.controller.rate_hz)
@@ -255,6 +260,7 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             raise DemoError(f"the controller stopped before its first cycle (exit {code}): "
                             f"{last[-1] if last else _tail(ctrl)} (logs: {logs})")
         result = demo_result(cfg, opts, out, summary)
+        result["cpu_waits"] = waits.result()
         result["zenoh_listen"] = listen or (cfg.telemetry.listen[0] if cfg.telemetry.listen else None)
         result["realtime"] = {"priority": priority, "emulator_priority": emulator_priority,
                               "plant_priority": plant_priority, "controller_cpu": cpu}

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hil.config import HilConfig
+from hil.cpu_waits import waits_text
 from hil.stats import quota_hint, schedule_stalls
 
 if TYPE_CHECKING:
@@ -137,6 +138,8 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
     if "plant_backend" in plant:  # the emulated arm's integration (absent on real drives)
         console.print(f"plant  {plant['integrator'].upper()} at {plant['substep_s'] * 1e3:g} ms on its "
                       f"{plant['plant_backend']} loops · {plant['plant_time_s']:.2f} s of arm time")
+    if result.get("clock") == "realtime" and (text := waits_text(result.get("cpu_waits"))):
+        console.print(f"cpu    {text}")  # hil.cpu_waits: from cycle 100 to the last progress line
     parts = len(result.get("recording_parts") or ())
     more = f" and {parts - 1} more part(s) (hil.recording_parts)" if parts > 1 else ""
     console.print(f"record {result['recording']}{more}")

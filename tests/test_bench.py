@@ -13,7 +13,7 @@ import pytest
 from hil.bench_bus import bisect_rate, bus_limit, cycle_frames, sustains
 from hil.bench_common import config_variant, cpu_times, dump_toml, histogram_percentiles, lost_slots, steal_share
 from hil.bench_loop import completed, quota_like
-from hil.bench_waits import process_schedstat
+from hil.cpu_waits import process_schedstat
 from hil.cli import main
 from hil.config import load_config
 
@@ -161,7 +161,7 @@ def test_bench_loop_writes_the_report(tmp_path: Path) -> None:
 
 
 def assert_cpu_waits(waits: dict | None) -> None:
-    """A run's CPU waits (hil.bench_waits): each of its processes ran and was measured."""
+    """A run's CPU waits (hil.cpu_waits): each of its processes ran and was measured."""
     if process_schedstat(os.getpid()) is None:
         assert waits is None  # a kernel without schedstats: nothing to report
         return

@@ -1,6 +1,7 @@
-"""How long each process of a benchmarked HIL run waited for a CPU, from the kernel's schedstat.
+"""How long each process of a HIL run waited for a CPU, from the kernel's schedstat.
 
-Why: cyclictest, the benches' floor, says what the machine takes from a thread that only
+`hil demo` measures it over each run (its summary's ``cpu`` line, ``cpu_waits`` in its JSON and
+in every bench run). Why: cyclictest, the benches' floor, says what the machine takes from a thread that only
 sleeps and wakes. The HIL's own real-time processes (loop, hub, plant) also wait for each
 other on two CPUs, for the recorder's and kernel threads' system calls (a kernel built with
 ``preempt=none`` switches only at their scheduling points: kdamond on this VM), and for vCPUs
@@ -18,6 +19,10 @@ from typing import Any
 #: kernel threads whose CPU time a report shows: the platform's DAMON monitor, which runs for
 #: hundreds of µs between scheduling points (docs/performance.md, "What PREEMPT_RT ... change")
 KERNEL_THREADS = ("kdamond",)
+
+#: the window opens at this cycle, as the benches' floor does (hil.bench_loop): start-up
+#: (configuration, enabling, the recorder's first chunk) is not what the loop runs on
+WINDOW_AFTER_CYCLES = 100
 
 Schedstat = tuple[int, int, int]  # (ns on a CPU, ns runnable but waiting for one, time slices)
 
@@ -126,6 +131,13 @@ class CpuWaits:
         except OSError:
             return False
 
+    def at_cycle(self, done: int) -> None:
+        """The run's progress: the window opens at WINDOW_AFTER_CYCLES, later calls read."""
+        if self._started:
+            self.sample()
+        elif done >= WINDOW_AFTER_CYCLES:
+            self.start()
+
     def sample(self) -> None:
         """One reading of every process still there (a no-op before start)."""
         if not self._started:
@@ -154,10 +166,16 @@ class CpuWaits:
         return out or None
 
 
-def waits_note(waits: Mapping[str, Mapping[str, Any]] | None) -> str:
-    """One log phrase: each process's wait for a CPU, and the kernel threads' CPU time."""
+def waits_text(waits: Mapping[str, Mapping[str, Any]] | None) -> str:
+    """Each process's wait for a CPU (share of the window), and the kernel threads' CPU time."""
     if not waits:
         return ""
     kernel = [f"{n} ran {w['run_ms']:.0f} ms" for n, w in waits.items() if n.startswith(KERNEL_THREADS)]
     ours = [f"{n} {w['waited_share']:.1%}" for n, w in waits.items() if not n.startswith(KERNEL_THREADS)]
-    return "; waited for a CPU: " + ", ".join(ours) + (f" ({', '.join(kernel)})" if kernel else "")
+    return "waited for a CPU: " + ", ".join(ours) + (f" ({', '.join(kernel)})" if kernel else "")
+
+
+def waits_note(waits: Mapping[str, Mapping[str, Any]] | None) -> str:
+    """waits_text as the tail of a bench log line ("" without it)."""
+    text = waits_text(waits)
+    return f"; {text}" if text else ""

@@ -1,7 +1,8 @@
-"""CPU waits per process (hil.bench_waits): real processes competing for one CPU, and the lookups
-of kernel threads and the recorder on a tree laid out like /proc."""
+"""CPU waits per process (hil.cpu_waits): real processes competing for one CPU, a realtime demo's
+own measurement, and the lookups of kernel threads and the recorder on a tree laid out like /proc."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -9,7 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from hil.bench_waits import CpuWaits, children_of, kernel_threads, parse_schedstat, process_schedstat, waits_note
+from hil.cpu_waits import (WINDOW_AFTER_CYCLES, CpuWaits, children_of, kernel_threads, parse_schedstat,
+                           process_schedstat, waits_note)
+
+REPO = Path(__file__).resolve().parent.parent
 
 HAVE_SCHEDSTAT = process_schedstat(os.getpid()) is not None
 
@@ -85,10 +89,12 @@ def test_kernel_threads_and_the_recorder_are_found_in_the_process_tree(tmp_path:
     waits = CpuWaits(proc=str(tmp_path))
     waits.watch({"controller": 10})
     waits.sample()  # before the window: nothing is read
-    waits.start()
+    waits.at_cycle(WINDOW_AFTER_CYCLES - 1)  # start-up is not measured
+    assert waits.result() is None
+    waits.at_cycle(WINDOW_AFTER_CYCLES)  # the window opens: the first reading
     assert waits.result() is None  # one reading is no window
     (tmp_path / "12" / "task" / "12" / "schedstat").write_text("900000 540000 9\n")
-    waits.sample()
+    waits.at_cycle(WINDOW_AFTER_CYCLES + 100)
     result = waits.result()
     # the recorder is found among the controller's children (not the resource tracker); a
     # reading that did not change still makes a window of zero work
@@ -96,3 +102,18 @@ def test_kernel_threads_and_the_recorder_are_found_in_the_process_tree(tmp_path:
     assert result["recorder"]["run_ms"] == pytest.approx(0.6) and result["recorder"]["slices"] == 4
     assert result["recorder"]["waited_ms"] == pytest.approx(0.5)
     assert "kdamond.0 ran" in waits_note(result)
+
+
+@pytest.mark.skipif(not HAVE_SCHEDSTAT, reason="this kernel keeps no schedstats (/proc/<pid>/task/*/schedstat)")
+def test_a_realtime_demo_reports_what_each_of_its_processes_waited(tmp_path: Path) -> None:
+    summary = tmp_path / "demo.json"
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--clock", "realtime", "--duration", "1.5",
+                           "--out", str(tmp_path / "run"), "--json", str(summary), "--zenoh-listen", "tcp/127.0.0.1:0"],
+                          cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    waits = json.loads(summary.read_text())["cpu_waits"]
+    assert {"controller", "plant", "hub-can0", "recorder"} <= set(waits), waits
+    for name in ("controller", "plant", "hub-can0", "recorder"):
+        w = waits[name]  # from cycle 100 (0.1 s) to the last progress line, ~0.1 s before the end
+        assert 0.5 < w["window_s"] < 1.5 and w["run_ms"] > 0 and 0.0 <= w["waited_share"] <= 1.0, (name, w)
+    assert "cpu    waited for a CPU: controller" in proc.stdout, proc.stdout[-2000:]
