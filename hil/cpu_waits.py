@@ -39,38 +39,39 @@ def parse_schedstat(text: str) -> Schedstat | None:
     return run_ns, wait_ns, slices
 
 
-def process_schedstat(pid: int, *, proc: str = "/proc") -> Schedstat | None:
-    """The sums over a process's threads, or None once it is gone (or without schedstats)."""
-    total, seen = [0, 0, 0], False
+def _per_thread(pid: int, name: str, proc: str) -> list[str] | None:
+    """The text of /proc/<pid>/task/<tid>/<name> for each of its threads still there; None
+    once the process is gone."""
     try:
         tids = os.listdir(f"{proc}/{pid}/task")
     except OSError:
         return None
+    texts = []
     for tid in tids:
         try:
-            with open(f"{proc}/{pid}/task/{tid}/schedstat") as f:
-                stat = parse_schedstat(f.read())
+            with open(f"{proc}/{pid}/task/{tid}/{name}") as f:
+                texts.append(f.read())
         except OSError:
             continue  # a thread that just ended
-        if stat is not None:
-            seen = True
-            for i, v in enumerate(stat):
-                total[i] += v
-    return (total[0], total[1], total[2]) if seen else None
+    return texts
+
+
+def process_schedstat(pid: int, *, proc: str = "/proc") -> Schedstat | None:
+    """The sums over a process's threads, or None once it is gone (or without schedstats)."""
+    stats = [stat for text in _per_thread(pid, "schedstat", proc) or () if (stat := parse_schedstat(text))]
+    if not stats:
+        return None
+    run_ns, wait_ns, slices = (sum(column) for column in zip(*stats))
+    return run_ns, wait_ns, slices
 
 
 def children_of(pid: int, *, proc: str = "/proc") -> list[int]:
     """The processes `pid`'s threads started (the kernel's children lists)."""
     found: list[int] = []
-    try:
-        tids = os.listdir(f"{proc}/{pid}/task")
-    except OSError:
-        return found
-    for tid in tids:
+    for text in _per_thread(pid, "children", proc) or ():
         try:
-            with open(f"{proc}/{pid}/task/{tid}/children") as f:
-                found += [int(x) for x in f.read().split()]
-        except (OSError, ValueError):
+            found += [int(x) for x in text.split()]
+        except ValueError:
             continue
     return found
 
