@@ -1,13 +1,15 @@
 """How long each process of a HIL run waited for a CPU, from the kernel's schedstat.
 
-`hil demo` measures it over each run (its summary's ``cpu`` line, ``cpu_waits`` in its JSON and
-in every bench run). Why: cyclictest, the benches' floor, says what the machine takes from a thread that only
-sleeps and wakes. The HIL's own real-time processes (loop, hub, plant) also wait for each
-other on two CPUs, for the recorder's and kernel threads' system calls (a kernel built with
-``preempt=none`` switches only at their scheduling points: kdamond on this VM), and for vCPUs
-the host took away. ``/proc/<pid>/task/<tid>/schedstat`` counts, per thread, the ns it ran and
-the ns it was runnable but waited for a CPU (run_delay): each process's wait over the measured
-window is what a core of its own would give back, measured in the same run.
+`hil demo` measures it over each run: its summary's ``cpu`` line, ``cpu_waits`` in its JSON
+and so in every bench run. Why: cyclictest, the benches' floor, says what the machine takes
+from a thread that only sleeps and wakes. The HIL's own real-time processes (loop, hub, plant)
+also wait for each other on two CPUs, for the recorder's and kernel threads' system calls (a
+kernel booted ``preempt=none`` switches only at their scheduling points: kdamond on this VM),
+and for vCPUs the host took away. ``/proc/<pid>/task/<tid>/schedstat`` counts, per thread,
+the ns it ran and the ns it was runnable but waited for a CPU (run_delay). The wait reported
+is the main thread's (the loop, the hub's and the plant's serving loops, the recorder's
+drain): over the window it is what a core of its own would give that process back, measured
+in the same run. The CPU time reported is all of the process's threads'.
 """
 from __future__ import annotations
 
@@ -63,6 +65,15 @@ def process_schedstat(pid: int, *, proc: str = "/proc") -> Schedstat | None:
         return None
     run_ns, wait_ns, slices = (sum(column) for column in zip(*stats))
     return run_ns, wait_ns, slices
+
+
+def thread_schedstat(pid: int, tid: int | None = None, *, proc: str = "/proc") -> Schedstat | None:
+    """One thread's (the main thread's by default), or None once it is gone."""
+    try:
+        with open(f"{proc}/{pid}/task/{pid if tid is None else tid}/schedstat") as f:
+            return parse_schedstat(f.read())
+    except OSError:
+        return None
 
 
 def children_of(pid: int, *, proc: str = "/proc") -> list[int]:
@@ -145,15 +156,18 @@ class CpuWaits:
             return
         now = time.monotonic()
         for name, pid in self._pids.items():
-            stat = process_schedstat(pid, proc=self._proc)
-            if stat is None:
+            every = process_schedstat(pid, proc=self._proc)
+            main = thread_schedstat(pid, proc=self._proc)
+            if every is None or main is None:
                 continue
+            stat = (every[0], main[1], every[2])  # CPU and slices of all threads, the main one's wait
             self._first.setdefault(name, (now, stat))
             self._last[name] = (now, stat)
 
     def result(self) -> dict[str, dict[str, Any]] | None:
-        """name -> {window_s, run_ms, waited_ms, waited_share (of the window), slices}; None
-        if nothing was read twice (no schedstats here, or the run ended before the window)."""
+        """name -> {window_s, run_ms and slices (all its threads), waited_ms and waited_share of
+        the window (its main thread)}; None if nothing was read twice (no schedstats here, or
+        the run ended before the window)."""
         out: dict[str, dict[str, Any]] = {}
         for name, (t0, first) in self._first.items():
             t1, last = self._last[name]

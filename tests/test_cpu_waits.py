@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from hil.cpu_waits import (WINDOW_AFTER_CYCLES, CpuWaits, children_of, kernel_threads, parse_schedstat,
-                           process_schedstat, waits_note)
+                           process_schedstat, thread_schedstat, waits_note)
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -86,6 +86,11 @@ def test_kernel_threads_and_the_recorder_are_found_in_the_process_tree(tmp_path:
     assert children_of(10, proc=str(tmp_path)) == [11, 12]
     assert process_schedstat(12, proc=str(tmp_path)) == (300000, 40000, 5)
     assert process_schedstat(99, proc=str(tmp_path)) is None
+    second = tmp_path / "12" / "task" / "13"  # a second thread: its CPU counts, its wait does not
+    second.mkdir()
+    (second / "schedstat").write_text("100000 900000 1\n")
+    assert process_schedstat(12, proc=str(tmp_path)) == (400000, 940000, 6)
+    assert thread_schedstat(12, proc=str(tmp_path)) == (300000, 40000, 5)
     waits = CpuWaits(proc=str(tmp_path))
     waits.watch({"controller": 10})
     waits.sample()  # before the window: nothing is read
@@ -100,7 +105,7 @@ def test_kernel_threads_and_the_recorder_are_found_in_the_process_tree(tmp_path:
     # reading that did not change still makes a window of zero work
     assert result is not None and set(result) == {"controller", "recorder", "kdamond.0"}, result
     assert result["recorder"]["run_ms"] == pytest.approx(0.6) and result["recorder"]["slices"] == 4
-    assert result["recorder"]["waited_ms"] == pytest.approx(0.5)
+    assert result["recorder"]["waited_ms"] == pytest.approx(0.5)  # the main thread's
     assert "kdamond.0 ran" in waits_note(result)
 
 
