@@ -169,6 +169,7 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
     mit_only = all(j.protocol == "mit" for j in cfg.joints)
     plant_priority = emulator_priority + MIT_PLANT_ABOVE_HUB if emulator_priority and mit_only else emulator_priority
     bus_faults = list(plan.hub)
+    restore = _terminate_as_error(out)
     try:
         for b in cfg.buses:
             interface, channel = overrides.get(b.name, (b.interface, b.channel))
@@ -274,11 +275,14 @@ def run_demo(cfg: HilConfig, opts: DemoOptions, *, console: Any = None) -> dict[
             Path(opts.json_path).write_text(json.dumps(result, indent=2))
         return result
     finally:
-        for c in children:
+        # the controller first: its stop sequence (zero torque, drives disabled, the recording
+        # finished) still has its bus and drives; then the plant, then the hubs
+        for c in reversed(children):
             c.close()
         for claim in claims:
             claim.release()
         shutil.rmtree(sockets, ignore_errors=True)
+        restore()
 
 
 #: SCHED_FIFO priority of the thread that carries out a `stall` fault (the loop runs at 80)
@@ -361,6 +365,36 @@ class ProcessFaultInjector:
 
 class DemoError(HilError):
     """A demo child process failed; the message quotes its log."""
+
+
+class DemoTerminated(HilError):
+    """SIGTERM (or SIGHUP) reached the demo: its processes were stopped, controller first."""
+
+    exit_code = 143  # 128 + SIGTERM, as a shell reports a process that SIGTERM ended
+
+
+def _terminate_as_error(out: Path) -> Callable[[], None]:
+    """Make SIGTERM and SIGHUP raise DemoTerminated in the demo's main thread, so that its
+    `finally` stops the hub, plant and controller it started (their default action would end
+    the demo alone and leave them running); returns what puts the old handlers back. Where
+    signals cannot be set (not the main thread), nothing changes."""
+    fired = []
+
+    def raise_terminated(signum: int, _frame: object) -> None:
+        if fired:  # a second signal must not cut the stopping short
+            return
+        fired.append(signum)
+        raise DemoTerminated(f"{signal.Signals(signum).name}: the demo's processes were stopped, "
+                             f"controller first; the run directory is {out}")
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = {sig: signal.signal(sig, raise_terminated) for sig in (signal.SIGTERM, signal.SIGHUP)}
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return restore
 
 
 def _tail(child: Child) -> str:
