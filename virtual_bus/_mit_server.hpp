@@ -58,6 +58,35 @@ double monotonic() {
   return static_cast<double>(ts.tv_sec) + static_cast<double>(ts.tv_nsec) * 1e-9;  // time.monotonic()
 }
 
+// ArmPlant.advance(tau, duration) from (q, v) at plant time t with the plant's RK4 sub-steps, into
+// (q, v); false if it became non-finite (nothing committed then, as there). The caller moves t.
+bool hold_rk4(Plant& p, Vector& q, Vector& v, const Vector& tau, double t, double duration, double substep) {
+  if (duration == 0.0) return true;
+  const double steps = std::ceil(duration / substep - 1e-9);
+  const Py_ssize_t n_sub = steps < 1.0 ? 1 : static_cast<Py_ssize_t>(steps);
+  const double h = duration / static_cast<double>(n_sub);
+  p.q = q;
+  p.v = v;
+  p.stage_inputs(tau.data(), t, h, n_sub);
+  p.rk4(n_sub, h);
+  if (!p.q.allFinite() || !p.v.allFinite()) return false;
+  q = p.q;
+  v = p.v;
+  return true;
+}
+
+// One datagram to the hub: HubBus.send without a timeout (wait while the socket buffer is full).
+bool send_datagram(int fd, const std::uint8_t* frame, long size) {
+  for (;;) {
+    if (send(fd, frame, static_cast<size_t>(size), MSG_DONTWAIT | MSG_NOSIGNAL) == size) return true;
+    if (errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR) return false;
+    pollfd out{fd, POLLOUT, 0};
+    Py_BEGIN_ALLOW_THREADS
+    poll(&out, 1, -1);
+    Py_END_ALLOW_THREADS
+  }
+}
+
 struct MitServer {
   Plant* plant = nullptr;
   PyObject* model = nullptr;  // strong references: the arrays stay alive and in place
@@ -117,23 +146,7 @@ struct MitServer {
     for (long i = 0; i < n; ++i) mit::publish(c(i), s(i), qq[i], vv[i]);
   }
 
-  // ArmPlant.advance(tau, duration) with the plant's RK4 sub-steps; false if it became non-finite
-  // (nothing committed then, as there).
-  bool hold(const Vector& tau, double duration) {
-    if (duration == 0.0) return true;
-    const double steps = std::ceil(duration / substep - 1e-9);
-    const Py_ssize_t n_sub = steps < 1.0 ? 1 : static_cast<Py_ssize_t>(steps);
-    const double h = duration / static_cast<double>(n_sub);
-    Plant& p = *plant;
-    p.q = q;
-    p.v = v;
-    p.stage_inputs(tau.data(), t, h, n_sub);
-    p.rk4(n_sub, h);
-    if (!p.q.allFinite() || !p.v.allFinite()) return false;
-    q = p.q;
-    v = p.v;
-    return true;
-  }
+  bool hold(const Vector& tau, double duration) { return hold_rk4(*plant, q, v, tau, t, duration, substep); }
 
   // Emulator._flush_spans: each span integrated on the torques that held over it (advance_to).
   bool flush() {
@@ -166,16 +179,7 @@ struct MitServer {
     publish(q_pred, v_pred);
   }
 
-  bool send_reply(long size) {
-    for (;;) {
-      if (send(fd, reply, static_cast<size_t>(size), MSG_DONTWAIT | MSG_NOSIGNAL) == size) return true;
-      if (errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR) return false;
-      pollfd out{fd, POLLOUT, 0};
-      Py_BEGIN_ALLOW_THREADS
-      poll(&out, 1, -1);  // HubBus.send without a timeout: wait while the socket buffer is full
-      Py_END_ALLOW_THREADS
-    }
-  }
+  bool send_reply(long size) { return send_datagram(fd, reply, size); }
 
   enum Taken { LEFT, TAKEN, TAKEN_NONFINITE };
 
