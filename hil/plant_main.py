@@ -99,6 +99,8 @@ def run_plant(cfg: HilConfig, *, clock: str, ready: Any = None, stats_json: str 
                 # MIT: commands answered the compiled way (virtual_bus/_mit_native.cpp, mit_server.py)
                 "mit_compiled_commands": sum(getattr(getattr(eb.group, "counters", None), "compiled", 0)
                                              for eb in emulated),
+                # CiA 402: RPDOs and SYNCs served the compiled way (virtual_bus/cia402_server.py)
+                "cia402_compiled_frames": stats.compiled_frames,
             }, indent=2))
         return 0
     finally:

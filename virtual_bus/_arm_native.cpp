@@ -331,6 +331,7 @@ PyObject* py_predict(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
 }  // namespace
 
 #include "_mit_server.hpp"
+#include "_cia402_server.hpp"
 
 namespace {
 
@@ -369,6 +370,11 @@ PyMethodDef kMethods[] = {
                "capsule: the realtime MIT plant's compiled serving loop (see _mit_server.hpp)"),
     HIL_METHOD("mit_serve", py_mit_serve,
                "mit_serve(server, io) -> reason: serve plain commands and catch-ups until Python's turn"),
+    HIL_METHOD("cia_server", py_cia_server,
+               "cia_server(model, consts, state, keeps, fd, rx, substep_s, period_s, lag_max_s, trace, answer_delay_s) "
+               "-> capsule: the realtime CiA 402 plant's compiled serving loop (see _cia402_server.hpp)"),
+    HIL_METHOD("cia_serve", py_cia_serve,
+               "cia_serve(server, io) -> reason: serve the steady state's RPDOs and SYNCs until Python's turn"),
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "_arm_native",
@@ -389,7 +395,26 @@ PyMODINIT_FUNC PyInit__arm_native() {
       {"IO_WATCHDOG_S", IO_WATCHDOG_S}, {"IO_WATCHDOG_IDLE_S", IO_WATCHDOG_IDLE_S},
       {"TRACE_FRAME", TRACE_FRAME}, {"TRACE_CATCH_UP", TRACE_CATCH_UP}, {"TRACE_FLUSH", TRACE_FLUSH},
       {"IO_SIZE", IO_SIZE}, {"SERVE_TIMER", SERVE_TIMER}, {"SERVE_DATAGRAM", SERVE_DATAGRAM},
-      {"SERVE_NONFINITE", SERVE_NONFINITE}, {"MIT_NC", mit::NC}, {"MIT_NF", mit::NF}};
+      {"SERVE_NONFINITE", SERVE_NONFINITE}, {"MIT_NC", mit::NC}, {"MIT_NF", mit::NF},
+      // the compiled CiA 402 loop's layouts (_cia402_server.hpp), as virtual_bus/cia402_server.py reads them
+      {"CIA_NC", cia::NC}, {"CIA_NF", cia::NF}, {"CIA_SLOT", cia::SLOT}, {"CIA_RPDO0", cia::RPDO0},
+      {"CIA_TPDO0", cia::TPDO0}, {"CIA_NODE_ID", cia::NODE_ID}, {"CIA_COUNTS_PER_RAD", cia::COUNTS_PER_RAD},
+      {"CIA_RATED_NM", cia::RATED_NM}, {"CIA_GEAR", cia::GEAR}, {"CIA_MAX_TORQUE", cia::MAX_TORQUE},
+      {"CIA_STATUSWORD", cia::STATUSWORD}, {"CIA_MODE_DISPLAY", cia::MODE_DISPLAY}, {"CIA_ERROR_CODE", cia::ERROR_CODE},
+      {"CIA_ERROR_REGISTER", cia::ERROR_REGISTER}, {"CIA_SYNC_OVERFLOW", cia::SYNC_OVERFLOW},
+      {"CIA_P_COB", cia::P_COB}, {"CIA_P_ENABLED", cia::P_ENABLED}, {"CIA_P_TRANS", cia::P_TRANS},
+      {"CIA_P_NBYTES", cia::P_NBYTES}, {"CIA_P_SYNC_START", cia::P_SYNC_START}, {"CIA_P_NFIELDS", cia::P_NFIELDS},
+      {"CIA_P_FIELD0", cia::P_FIELD0}, {"CIA_CONTROLWORD", cia::CONTROLWORD},
+      {"CIA_PREVIOUS_CONTROLWORD", cia::PREVIOUS_CONTROLWORD}, {"CIA_TARGET", cia::TARGET},
+      {"CIA_APPLIED", cia::APPLIED}, {"CIA_POSITION", cia::POSITION}, {"CIA_VELOCITY", cia::VELOCITY},
+      {"CIA_SYNC_COUNT", cia::SYNC_COUNT}, {"CIA_STARTED0", cia::STARTED0}, {"CIA_RPDO_TIME0", cia::RPDO_TIME0},
+      {"CIA_LATCH_ORDER0", cia::LATCH_ORDER0}, {"CIA_LATCH_LEN0", cia::LATCH_LEN0},
+      {"CIA_LATCH_DATA0", cia::LATCH_DATA0}, {"CIA_IO_T0", cia::IO_T0}, {"CIA_IO_RETURN_BY", cia::IO_RETURN_BY},
+      {"CIA_IO_DRIVES_DUE", cia::IO_DRIVES_DUE}, {"CIA_IO_STOP_AT_T", cia::IO_STOP_AT_T}, {"CIA_IO_SEQ", cia::IO_SEQ},
+      {"CIA_IO_PLANT_T", cia::IO_PLANT_T}, {"CIA_IO_DROPS", cia::IO_DROPS}, {"CIA_IO_FRAMES", cia::IO_FRAMES},
+      {"CIA_IO_FRAMES_TX", cia::IO_FRAMES_TX}, {"CIA_IO_TX_ERRORS", cia::IO_TX_ERRORS},
+      {"CIA_IO_TRIGGERS", cia::IO_TRIGGERS}, {"CIA_IO_LAST_RX", cia::IO_LAST_RX}, {"CIA_IO_LENGTH", cia::IO_LENGTH},
+      {"CIA_IO_TRACED", cia::IO_TRACED}, {"CIA_IO_CYCLE_START", cia::IO_CYCLE_START}, {"CIA_IO_SIZE", cia::IO_SIZE}};
   for (const auto& [name, value] : constants) {
     if (PyModule_AddIntConstant(module, name, value) != 0) {
       Py_DECREF(module);

@@ -13,7 +13,8 @@ arrival and the exact integration follows once the command round is complete
 (virtual_bus/mit_realtime.py says why and when a frame waits for it instead; the path itself is
 the mixin virtual_bus/emulator_mit.py). With the arm
 released and every drive enabled, that steady state is served by a compiled loop
-(virtual_bus/mit_server.py) that hands everything else back to the code here.
+(virtual_bus/mit_server.py) that hands everything else back to the code here; so is CiA 402's
+(virtual_bus/cia402_server.py: RPDOs latched, SYNCs answered, the cycle integrated).
 
 Frames come from the run loop (virtual_bus/emulator_loop.py, mixed in); this module decides
 what each does to the drives and the arm. The shared types are virtual_bus/emulator_types.py.
@@ -40,6 +41,7 @@ from virtual_bus.emulator_types import (
     uses_sync,
 )
 from virtual_bus.errors import VirtualBusError
+from virtual_bus.cia402_server import CompiledCiaServer
 from virtual_bus.mit_server import CompiledMitServer
 
 from virtual_bus import emulator_mit
@@ -323,9 +325,12 @@ class Emulator(RunLoop, MitRealtimePath):
         if round_complete and self._primary is None:
             self._trigger(now)
 
-    def _compiled_server(self) -> CompiledMitServer | None:
-        """The realtime MIT plant's compiled serving loop, where it applies (virtual_bus/mit_server.py)."""
-        return CompiledMitServer.build(self, self.period_s, CATCH_UP_AB4_PERIODS, emulator_mit.MIT_PREDICT_MAX_S)
+    def _compiled_server(self) -> CompiledMitServer | CompiledCiaServer | None:
+        """The realtime plant's compiled serving loop, where one applies: MIT (virtual_bus/mit_server.py)
+        or CiA 402 (virtual_bus/cia402_server.py)."""
+        if self._mit_realtime:
+            return CompiledMitServer.build(self, self.period_s, CATCH_UP_AB4_PERIODS, emulator_mit.MIT_PREDICT_MAX_S)
+        return CompiledCiaServer.build(self, self.period_s, SYNC_ANSWER_MAX_LAG_PERIODS)
 
     def _next_poll(self, dev: float) -> float:
         """When the drives' timers are next due (device time); realtime MIT: also when the arm

@@ -19,6 +19,7 @@ from virtual_bus.bus import HubBus
 from virtual_bus.emulator_types import EmulatedBus, EmulatorError, EmulatorStats
 
 if TYPE_CHECKING:
+    from virtual_bus.cia402_server import CompiledCiaServer
     from virtual_bus.mit_server import CompiledMitServer
 
 #: frames already waiting that are handled before the drives' timers run. When the emulator
@@ -38,14 +39,14 @@ class RunLoop:
     stats: EmulatorStats
     _stop: threading.Event
     _drives_due: float  # when the drives' own timers are next due (set by _next_poll)
-    _serving: CompiledMitServer | None = None  # the compiled loop that run() serves with, if any
+    _serving: CompiledMitServer | CompiledCiaServer | None = None  # the compiled loop run() serves with, if any
 
     if TYPE_CHECKING:  # the Emulator's, which this mixin drives
         def device_time(self, wall: float) -> float: ...
         def handle(self, eb: EmulatedBus, msg: can.Message, now: float) -> None: ...
         def _next_poll(self, dev: float) -> float: ...
         def _idle(self, now: float) -> None: ...
-        def _compiled_server(self) -> CompiledMitServer | None: ...
+        def _compiled_server(self) -> CompiledMitServer | CompiledCiaServer | None: ...
 
     def stop(self) -> None:
         """End run() (from a signal handler or another thread): the compiled loop returns at once."""

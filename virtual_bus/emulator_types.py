@@ -37,6 +37,8 @@ class EmulatorStats:
     triggers: int = 0
     plant_time_s: float = 0.0
     errors: list[str] = field(default_factory=list)
+    #: CiA 402: frames (RPDOs and SYNCs) served by the compiled loop (virtual_bus/cia402_server.py)
+    compiled_frames: int = 0
 
 
 @dataclass(frozen=True)
