@@ -176,8 +176,6 @@ struct CiaServer {
     io[cia::IO_FRAMES] += 1.0;
   }
 
-  enum Taken { LEFT, TAKEN, TAKEN_NONFINITE };
-
   // EmulatedDrive.on_rpdo for a synchronous RPDO to an OPERATIONAL drive: latched until the SYNC
   Taken on_rpdo(long size, long r, long length, double now, double* io) {
     const long i = r / cia::SLOTS, k = r % cia::SLOTS;
@@ -411,44 +409,14 @@ PyObject* py_cia_serve(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   sv->q = ConstMap(io + cia::IO_SIZE, n);
   sv->v = ConstMap(io + cia::IO_SIZE + n, n);
   io[cia::IO_LENGTH] = 0.0;
-  long reason = SERVE_TIMER;
-  bool nonfinite = false;
-  for (;;) {
-    double now = monotonic();
-    if (now >= io[cia::IO_DRIVES_DUE] || now >= io[cia::IO_RETURN_BY]) break;  // the drives' timers: Python's
-    const ssize_t size = recv(sv->fd, sv->rx, 256, MSG_DONTWAIT);
-    if (size < 0 && (errno == EAGAIN || errno == EWOULDBLOCK)) {
-      const double until = std::min(io[cia::IO_DRIVES_DUE], io[cia::IO_RETURN_BY]);
-      const double left = until - now > 0.0 ? until - now : 0.0;
-      timespec timeout{static_cast<time_t>(left), static_cast<long>((left - std::floor(left)) * 1e9)};
-      pollfd in{sv->fd, POLLIN, 0};
-      int ready;
-      Py_BEGIN_ALLOW_THREADS
-      ready = ppoll(&in, 1, &timeout, nullptr);
-      Py_END_ALLOW_THREADS
-      if (ready < 0) break;  // a signal: Python runs its handlers
-      continue;
-    }
-    if (size <= 0) {  // the hub went away or the socket failed: Python's recv raises, naming it
-      reason = SERVE_DATAGRAM;
-      break;
-    }
-    now = monotonic();
-    const CiaServer::Taken taken = sv->command(static_cast<long>(size), now, io);
-    if (taken == CiaServer::TAKEN_NONFINITE) {
-      nonfinite = true;
-      break;
-    }
-    if (taken == CiaServer::LEFT) {
-      reason = SERVE_DATAGRAM;
-      io[cia::IO_LENGTH] = static_cast<double>(size);
-      break;
-    }
-  }
+  const long reason = serve_loop(
+      sv->fd, sv->rx, [&](double now) { return now < io[cia::IO_DRIVES_DUE] && now < io[cia::IO_RETURN_BY]; },
+      [&] { return std::min(io[cia::IO_DRIVES_DUE], io[cia::IO_RETURN_BY]); },
+      [&](long size, double now) { return sv->command(size, now, io); }, &io[cia::IO_LENGTH]);
   io[cia::IO_PLANT_T] = sv->t;
   Map(io + cia::IO_SIZE, n) = sv->q;
   Map(io + cia::IO_SIZE + n, n) = sv->v;
-  return PyLong_FromLong(nonfinite ? static_cast<long>(SERVE_NONFINITE) : reason);
+  return PyLong_FromLong(reason);
 }
 
 }  // namespace

@@ -87,6 +87,43 @@ bool send_datagram(int fd, const std::uint8_t* frame, long size) {
   }
 }
 
+// What a compiled server did with one datagram: answered it, left it for Python (unchanged), or
+// answered it and found the arm non-finite.
+enum Taken { LEFT, TAKEN, TAKEN_NONFINITE };
+
+// The serving loop of both compiled plants: `timers(now)` first (false: Python's turn), then the
+// next datagram from the hub's socket into rx, handed to `take(size, now)`; while none comes, a
+// wait in ppoll until `wake()` (monotonic). Returns SERVE_TIMER (a timer, or a signal: Python
+// runs its handlers), SERVE_DATAGRAM (with *length the size of the datagram left in rx for
+// Python; with *length 0 the socket failed or the hub went away, which Python's recv raises,
+// naming it) or SERVE_NONFINITE (take found the arm non-finite).
+template <typename Timers, typename Wake, typename Take>
+long serve_loop(int fd, std::uint8_t* rx, Timers timers, Wake wake, Take take, double* length) {
+  for (;;) {
+    const double now = monotonic();
+    if (!timers(now)) return SERVE_TIMER;
+    const ssize_t size = recv(fd, rx, 256, MSG_DONTWAIT);
+    if (size < 0 && (errno == EAGAIN || errno == EWOULDBLOCK)) {
+      const double left = wake() - now > 0.0 ? wake() - now : 0.0;
+      timespec timeout{static_cast<time_t>(left), static_cast<long>((left - std::floor(left)) * 1e9)};
+      pollfd in{fd, POLLIN, 0};
+      int ready;
+      Py_BEGIN_ALLOW_THREADS
+      ready = ppoll(&in, 1, &timeout, nullptr);
+      Py_END_ALLOW_THREADS
+      if (ready < 0) return SERVE_TIMER;
+      continue;
+    }
+    if (size <= 0) return SERVE_DATAGRAM;
+    const Taken taken = take(static_cast<long>(size), monotonic());
+    if (taken == TAKEN_NONFINITE) return SERVE_NONFINITE;
+    if (taken == LEFT) {
+      *length = static_cast<double>(size);
+      return SERVE_DATAGRAM;
+    }
+  }
+}
+
 struct MitServer {
   Plant* plant = nullptr;
   PyObject* model = nullptr;  // strong references: the arrays stay alive and in place
@@ -180,8 +217,6 @@ struct MitServer {
   }
 
   bool send_reply(long size) { return send_datagram(fd, reply, size); }
-
-  enum Taken { LEFT, TAKEN, TAKEN_NONFINITE };
 
   // One datagram of `size` bytes in rx at wall time `now`: answered here, or left for Python
   // (then nothing changed); TAKEN_NONFINITE: answered, and the round's integration failed.
@@ -368,43 +403,16 @@ PyObject* py_mit_serve(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   sv->v = ConstMap(io + IO_SIZE + n, n);
   sv->span_end.clear();
   io[IO_LENGTH] = 0.0;
-  long reason = SERVE_TIMER;
   bool nonfinite = false;
-  for (;;) {
-    double now = monotonic();
-    if (now >= io[IO_CATCH_UP_AT] && !sv->catch_up_at(now, io, nonfinite)) break;
-    if ((now >= io[IO_DRIVES_DUE] && !sv->drives_due_at(now, io)) || now >= io[IO_RETURN_BY]) break;
-    const ssize_t size = recv(sv->fd, sv->rx, 256, MSG_DONTWAIT);
-    if (size < 0 && (errno == EAGAIN || errno == EWOULDBLOCK)) {
-      double until = io[IO_CATCH_UP_AT];
-      until = io[IO_DRIVES_DUE] < until ? io[IO_DRIVES_DUE] : until;
-      until = io[IO_RETURN_BY] < until ? io[IO_RETURN_BY] : until;
-      const double left = until - now > 0.0 ? until - now : 0.0;
-      timespec timeout{static_cast<time_t>(left), static_cast<long>((left - std::floor(left)) * 1e9)};
-      pollfd in{sv->fd, POLLIN, 0};
-      int ready;
-      Py_BEGIN_ALLOW_THREADS
-      ready = ppoll(&in, 1, &timeout, nullptr);
-      Py_END_ALLOW_THREADS
-      if (ready < 0) break;  // a signal: Python runs its handlers
-      continue;
-    }
-    if (size <= 0) {  // the hub went away or the socket failed: Python's recv raises, naming it
-      reason = SERVE_DATAGRAM;
-      break;
-    }
-    now = monotonic();
-    const MitServer::Taken taken = sv->command(static_cast<long>(size), now, io);
-    if (taken == MitServer::TAKEN_NONFINITE) {
-      nonfinite = true;
-      break;
-    }
-    if (taken == MitServer::LEFT) {
-      reason = SERVE_DATAGRAM;
-      io[IO_LENGTH] = static_cast<double>(size);
-      break;
-    }
-  }
+  const long reason = serve_loop(
+      sv->fd, sv->rx,
+      [&](double now) {
+        if (now >= io[IO_CATCH_UP_AT] && !sv->catch_up_at(now, io, nonfinite)) return false;
+        return !((now >= io[IO_DRIVES_DUE] && !sv->drives_due_at(now, io)) || now >= io[IO_RETURN_BY]);
+      },
+      [&] { return std::min(std::min(io[IO_CATCH_UP_AT], io[IO_DRIVES_DUE]), io[IO_RETURN_BY]); },
+      [&](long size, double now) { return sv->command(size, now, io); }, &io[IO_LENGTH]);
+  if (reason == SERVE_NONFINITE) nonfinite = true;
   if (!sv->span_end.empty()) sv->note(io, TRACE_FLUSH, monotonic());
   if (!nonfinite && !sv->flush()) nonfinite = true;
   io[IO_PLANT_T] = sv->t;
