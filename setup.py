@@ -17,6 +17,20 @@ import sys
 from pathlib import Path
 
 from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+
+class FreshBuildExt(build_ext):
+    """Removes an extension's old binary from the source tree before an editable (or in-place)
+    build makes it again: a failed optional build would otherwise leave the last good binary
+    there, and the plant would run code that no longer matches its source without a word.
+    Without it the plant runs its Python loops, and says so (`hil demo`'s plant line)."""
+
+    def build_extension(self, ext: Extension) -> None:
+        if getattr(self, "editable_mode", False) or self.inplace:
+            (Path(__file__).resolve().parent / self.get_ext_filename(ext.name)).unlink(missing_ok=True)
+        super().build_extension(ext)
+
 
 # What pinocchio's CMake config gives every consumer of its headers (lib/cmake/pinocchio).
 PINOCCHIO_DEFINES = [
@@ -55,4 +69,4 @@ if wanted:  # the emulated MIT motors' per-frame work: no headers but Python's, 
         extra_compile_args=["-std=c++17", "-O2", "-g0"], language="c++", optional=True,
     ))
 
-setup(ext_modules=extensions)
+setup(ext_modules=extensions, cmdclass={"build_ext": FreshBuildExt})
