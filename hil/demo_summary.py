@@ -74,8 +74,10 @@ def demo_result(cfg: HilConfig, opts: DemoOptions, out: Path, summary: dict[str,
                 hub_loads.append(stats["load"])
                 stamped = sum(c.get("ready_stamped", 0) for c in stats.get("clients", ()))
                 if stamped:
-                    answers[b.name] = {"stamped": stamped,
-                                       "late": sum(c.get("ready_late", 0) for c in stats.get("clients", ()))}
+                    clients = stats.get("clients", ())
+                    answers[b.name] = {"stamped": stamped, "late": sum(c.get("ready_late", 0) for c in clients),
+                                       "idle": sum(c.get("ready_idle", 0) for c in clients),
+                                       "idle_s": sum(c.get("ready_idle_s", 0.0) for c in clients)}
     return {
         "robot": cfg.robot,
         "scenario": cfg.scenario.name,
@@ -126,10 +128,11 @@ def print_summary(result: dict[str, Any], console: Any) -> None:
             console.print(f"       {hint}")
     console.print(f"bus    load {bus['load'] * 100:.1f} % · {bus['frames_tx']} frames sent, {bus['frames_rx']} received")
     for name, a in (bus.get("answers") or {}).items():
-        if a["late"]:  # sent more than a frame time after their modelled ready time
-            console.print(f"       {name}: {a['late']} of {a['stamped']} emulated answers reached the hub more than "
-                          "a frame time after their modelled turnaround: there the plant emulator's own latency "
-                          "set their place on the wire")
+        if a.get("idle"):  # late on an idle wire: the plant's latency, not the model, placed them
+            console.print(f"       {name}: {a['idle']} of {a['stamped']} emulated answers came late to an idle wire "
+                          f"({a['idle_s'] * 1e3:.1f} ms of wire time in all): there the plant emulator's own latency "
+                          f"set their place on the wire ({a['late']} came more than a frame time after their "
+                          "modelled turnaround)")
     for name, c in (bus.get("counters") or {}).items():
         if held := (c.get("extra") or {}).get("commands_held"):  # MIT: drivers.mit.accounting; CiA: Cia402Bus
             console.print(f"       {name}: {held} command(s) held back while the loop was behind its schedule: those "

@@ -91,6 +91,27 @@ def test_a_ready_time_is_believed_only_a_frame_time_back(sock_dir: Path, buses: 
     # started at the latest a frame time before the hub had it: delivered no earlier than then
     assert answer.timestamp >= sent_at - EPOCH_RESOLUTION
     assert (b["ready_stamped"], b["ready_late"]) == (1, 1)
+    # within a frame time of the wire going idle: it started there, the wire never idled for it
+    assert (b["ready_idle"], b["ready_idle_s"]) == (0, 0.0)
+
+
+def test_a_late_answer_on_an_idle_wire_counts_the_wire_time_it_cost(sock_dir: Path, buses: list[HubBus]) -> None:
+    """Ready at the request's end but sent three frame times later: the wire idled from the end
+    of the request to the answer's start, a frame time before the hub had it."""
+    sock = str(sock_dir / "h.sock")
+    with Hub(sock, bitrate=BITRATE):
+        a, b, mon = (open_bus(buses, sock, name=n) for n in ("a", "b", "monitor"))
+        a.send(std(0x100))
+        request = recv_n(b, 1)[0]
+        frame_time = timing.frame_duration_s(request, BITRATE)
+        past(request.timestamp + 3 * frame_time)
+        b.send(std(0x101), ready_at=request.timestamp)
+        answer = recv_n(mon, 2)[1]
+        stats = {c["name"]: c for c in read_hub_stats(sock)["clients"]}["b"]
+    assert (stats["ready_stamped"], stats["ready_late"], stats["ready_idle"]) == (1, 1, 1)
+    idle = answer.timestamp - timing.frame_duration_s(answer, BITRATE) - request.timestamp
+    assert idle > frame_time
+    assert stats["ready_idle_s"] == pytest.approx(idle, abs=EPOCH_RESOLUTION)
 
 
 def test_a_ready_time_ahead_of_the_frame_is_its_arrival(sock_dir: Path, buses: list[HubBus]) -> None:

@@ -110,6 +110,8 @@ def test_mit_realtime_late_replies_cost_held_cycles_not_delay(tmp_path: Path) ->
     assert result["bus"]["injected"]["can0"]["delay_spikes"] > 0, result["bus"]["injected"]
     answers = result["bus"]["answers"]["can0"]  # every reply went out with its ready time
     assert answers["stamped"] >= result["bus"]["frames_rx"] > 0 and 0 <= answers["late"] <= answers["stamped"]
+    # those that left the wire idle are among the late ones, each for at most the stall it met
+    assert 0 <= answers["idle"] <= answers["late"] and 0.0 <= answers["idle_s"] <= 3.0
     assert result["loop"]["missing_frames"] > 0  # the spikes did make replies late
     # a late reply may make a cycle's feedback the answer to the command before last (the answer
     # to the last one had not come by the deadline); older only now and then, never for good.

@@ -245,7 +245,12 @@ class Hub(HubSockets, HubControl):
             return
         key, bits, dur, arb_id, extended = info
         if ready is not None and self._realtime:
-            arrival = self._ready_arrival(c, arrival, ready - self._epoch, dur)
+            ready -= self._epoch
+            placed = self._ready_arrival(c, arrival, ready, dur)
+            pending = Pending(data, key, placed, bits, dur, c, arb_id, extended)
+            pending.ready = min(ready, placed)
+            c.fifo.append(pending)
+            return
         c.fifo.append(Pending(data, key, arrival, bits, dur, c, arb_id, extended))
 
     @staticmethod
@@ -320,6 +325,10 @@ class Hub(HubSockets, HubControl):
                     winner, best = c, head
         assert winner is not None and best is not None
         winner.fifo.popleft()
+        if start > self._free_at and best.ready < start and winner is not self._babbler:
+            # a late answer on an idle wire: it would have started when its sender had it ready
+            winner.ready_idle += 1
+            winner.ready_idle_s += start - max(self._free_at, best.ready)
         if winner is not self._babbler:
             if not winner.connected and not winner.fifo:
                 self._senders.remove(winner)  # a closed client's last queued frame

@@ -37,7 +37,7 @@ class Client:
 
     __slots__ = ("cid", "sock", "fileno", "name", "pid", "role", "ready", "recv_own", "fd",
                  "filters", "fifo", "tx", "rx", "rx_drops", "malformed", "discarded", "seq",
-                 "connected", "ready_stamped", "ready_late")
+                 "connected", "ready_stamped", "ready_late", "ready_idle", "ready_idle_s")
 
     def __init__(self, cid: int, sock: socket.socket) -> None:
         self.cid, self.sock, self.fileno = cid, sock, sock.fileno()
@@ -49,6 +49,9 @@ class Client:
         # frames that came with a ready time (wire.TX_TRAILER); those whose ready time was more
         # than their own frame time before the hub had them (started a frame time before then)
         self.ready_stamped = self.ready_late = 0
+        # of the late ones, those that found the wire idle, and how long it idled for them: where
+        # the sender's own latency, not the model, set the frame's place on the wire
+        self.ready_idle, self.ready_idle_s = 0, 0.0
         self.connected = True
 
     def accepts(self, arb_id: int, extended: bool) -> bool:
@@ -67,7 +70,7 @@ class Client:
                 "tx": self.tx, "rx": self.rx, "rx_drops": self.rx_drops,
                 "malformed": self.malformed, "tx_discarded": self.discarded,
                 "tx_queued": len(self.fifo), "ready_stamped": self.ready_stamped,
-                "ready_late": self.ready_late}
+                "ready_late": self.ready_late, "ready_idle": self.ready_idle, "ready_idle_s": self.ready_idle_s}
 
 
 def _set_timer_slack_1ns() -> None:

@@ -62,13 +62,15 @@ class FrameTimes:
 class Pending:
     """A frame in a sender's TX FIFO or on the wire (src None: the babbling node's)."""
 
-    __slots__ = ("raw", "key", "arrival", "bits", "dur", "src", "arb_id", "extended", "error")
+    __slots__ = ("raw", "key", "arrival", "bits", "dur", "src", "arb_id", "extended", "error", "ready")
 
     def __init__(self, raw: bytes, key: int, arrival: float, bits: int, dur: float,
                  src: Client | None, arb_id: int, extended: bool) -> None:
         self.raw, self.key, self.arrival, self.bits, self.dur = raw, key, arrival, bits, dur
         self.src, self.arb_id, self.extended = src, arb_id, extended
         self.error = False
+        #: when its sender had it ready (bus clock): its arrival, unless it came late with a ready time
+        self.ready = arrival
 
 
 class Dropped(Pending):
