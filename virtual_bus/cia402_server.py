@@ -49,6 +49,7 @@ FIELD_KINDS = {Od.STATUSWORD: 0, Od.POSITION_ACTUAL: 1, Od.VELOCITY_ACTUAL: 2, O
                Od.CONTROLWORD: 4, Od.TARGET_TORQUE: 5, Od.MODES_OF_OPERATION_DISPLAY: 6, Od.ERROR_CODE_402: 7,
                Od.ERROR_REGISTER: 8}
 SLOTS = 4  # PDOs 1-4 of each direction
+INTEGER_CODES = "bBhHiIlLqQ"  # struct codes of the integers the loop packs (lower case: signed)
 CST = 10  # cyclic synchronous torque (0x6060)
 
 
@@ -67,10 +68,10 @@ def field_code(entry: Any, var: Any, kinds: dict[int, int]) -> int | None:
     packer = var.STRUCT_TYPES.get(var.data_type)
     if kind is None or entry.subindex != 0 or not isinstance(packer, struct.Struct):
         return None
-    size = packer.size
-    if size * 8 != entry.bits or size not in (1, 2, 4, 8):
-        return None
-    return kind + 16 * size + 256 * packer.format[-1].islower()
+    code, size = packer.format[-1], packer.size
+    if code not in INTEGER_CODES or size * 8 != entry.bits:
+        return None  # a float or an odd size: the loop packs integers only
+    return kind + 16 * size + 256 * code.islower()
 
 
 class CompiledCiaServer:
