@@ -182,3 +182,17 @@ def test_the_loop_is_only_built_where_it_applies() -> None:
     assert CompiledCiaServer.build(emulator(Capture(), ()), PERIOD, SYNC_ANSWER_MAX_LAG_PERIODS) is None
     for _host, device in virtual_pair():
         assert CompiledCiaServer.build(emulator(device, ()), PERIOD, SYNC_ANSWER_MAX_LAG_PERIODS) is None
+
+
+def test_hil_plant_server_0_serves_the_python_way(sock_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The comparisons' switch: the emulator asks for no compiled loop (the same frames, bit for bit)."""
+    sock = str(sock_dir / "can0.sock")
+    with Hub(sock, timing="realtime"):
+        dev = HubBus(sock, name="plant")
+        try:
+            emu = emulator(dev, ())
+            assert isinstance(emu._compiled_server(), CompiledCiaServer)
+            monkeypatch.setenv("HIL_PLANT_SERVER", "0")
+            assert emu._compiled_server() is None
+        finally:
+            dev.shutdown()

@@ -22,6 +22,7 @@ what each does to the drives and the arm. The shared types are virtual_bus/emula
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from typing import Callable, Sequence
@@ -327,7 +328,10 @@ class Emulator(RunLoop, MitRealtimePath):
 
     def _compiled_server(self) -> CompiledMitServer | CompiledCiaServer | None:
         """The realtime plant's compiled serving loop, where one applies: MIT (virtual_bus/mit_server.py)
-        or CiA 402 (virtual_bus/cia402_server.py)."""
+        or CiA 402 (virtual_bus/cia402_server.py). ``HIL_PLANT_SERVER=0`` in the environment serves
+        every frame the Python way (for comparisons: the same frames, bit for bit)."""
+        if os.environ.get("HIL_PLANT_SERVER", "1").strip() == "0":
+            return None
         if self._mit_realtime:
             return CompiledMitServer.build(self, self.period_s, CATCH_UP_AB4_PERIODS, emulator_mit.MIT_PREDICT_MAX_S)
         return CompiledCiaServer.build(self, self.period_s, SYNC_ANSWER_MAX_LAG_PERIODS)
