@@ -56,8 +56,8 @@ if wanted and not includes:
 extensions = [
     Extension(
         "virtual_bus._arm_native", ["virtual_bus/_arm_native.cpp"], include_dirs=includes,
-        depends=["virtual_bus/_mit_server.hpp", "virtual_bus/_cia402_server.hpp", "virtual_bus/_mit_motors.hpp",
-                 "virtual_bus/_py_buffer.hpp"],
+        depends=["virtual_bus/_plant_server.hpp", "virtual_bus/_mit_server.hpp", "virtual_bus/_cia402_server.hpp",
+                 "virtual_bus/_cia402_layout.hpp", "virtual_bus/_mit_motors.hpp", "virtual_bus/_py_buffer.hpp"],
         define_macros=PINOCCHIO_DEFINES, extra_compile_args=["-std=c++17", "-O3", "-g0"], language="c++",
         optional=True,
     )

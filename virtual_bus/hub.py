@@ -244,21 +244,17 @@ class Hub(HubSockets, HubControl):
             self.drops["busoff"] += 1
             return
         key, bits, dur, arb_id, extended = info
+        pending = Pending(data, key, arrival, bits, dur, c, arb_id, extended)
         if ready is not None and self._realtime:
-            ready -= self._epoch
-            placed = self._ready_arrival(c, arrival, ready, dur)
-            pending = Pending(data, key, placed, bits, dur, c, arb_id, extended)
-            pending.ready = min(ready, placed)
-            c.fifo.append(pending)
-            return
-        c.fifo.append(Pending(data, key, arrival, bits, dur, c, arb_id, extended))
+            pending.arrival = self._ready_arrival(c, arrival, ready - self._epoch, dur)
+            pending.ready = min(ready - self._epoch, pending.arrival)
+        c.fifo.append(pending)
 
     @staticmethod
     def _ready_arrival(c: Client, arrival: float, ready: float, dur: float) -> float:
-        """A frame's arrival on the wire model given the time its sender had it ready (bus
-        clock): that time, but never after the frame reached the hub, nor more than the
-        frame's own duration before it -- its end, and so its delivery, is never before the hub
-        had it (earlier than that the sender is counted late)."""
+        """A frame's arrival on the wire model given the time its sender had it ready (bus clock):
+        that time, but never after the frame reached the hub, nor more than the frame's own duration
+        before it -- its end, and so its delivery, is never before the hub had it (earlier: late)."""
         c.ready_stamped += 1
         earliest = arrival - dur
         if ready < earliest:
@@ -325,8 +321,7 @@ class Hub(HubSockets, HubControl):
                     winner, best = c, head
         assert winner is not None and best is not None
         winner.fifo.popleft()
-        if start > self._free_at and best.ready < start and winner is not self._babbler:
-            # a late answer on an idle wire: it would have started when its sender had it ready
+        if start > self._free_at and best.ready < start and winner is not self._babbler:  # late, wire idle
             winner.ready_idle += 1
             winner.ready_idle_s += start - max(self._free_at, best.ready)
         if winner is not self._babbler:
