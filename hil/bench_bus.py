@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from hil.bench_common import Cyclictest, config_variant, machine_info, write_json
+from hil.bench_common import CYCLICTEST_INSTALL_HINT, Cyclictest, config_variant, machine_info, write_json
 from hil.bench_loop import DEFAULT_PRIORITY, default_cpu, one_run
 from hil.cpu_waits import waits_note
 from hil.config import HilConfig, load_config
@@ -203,7 +203,10 @@ def bench_bus(*, cases: tuple[str, ...] = tuple(CASES), duration_s: float = 3.0,
     root = Path(work_dir or tempfile.mkdtemp(prefix="hil-bench-bus-"))
     root.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"bench": "bus", "machine": machine_info(), "priority": priority, "cpu": cpu,
-                              "trial_duration_s": duration_s, "tries": tries, "max_miss_rate": MAX_MISS_RATE, "cases": {}}
+                              "trial_duration_s": duration_s, "tries": tries, "max_miss_rate": MAX_MISS_RATE,
+                              "cyclictest": Cyclictest.available(), "cases": {}}
+    if not report["cyclictest"]:  # the rule then charges the bus with every slot the machine lost too
+        log(f"warning: {CYCLICTEST_INSTALL_HINT}; no trial discounts the slots the machine lost")
     for name in cases:
         config = str(CONFIG_DIR / CASES[name])
         per_schedule = {}

@@ -171,7 +171,11 @@ def assert_cpu_waits(waits: dict | None) -> None:
         assert w["run_ms"] > 0 and w["window_s"] > 0 and 0.0 <= w["waited_share"] <= 1.0, (name, w)
 
 
-def test_bench_bus_writes_the_report(tmp_path: Path) -> None:
+def test_bench_bus_writes_the_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.bench_common import Cyclictest
+
+    monkeypatch.setattr(Cyclictest, "available", staticmethod(lambda: False))  # a machine without rt-tests
     out = tmp_path / "bus.json"
     code = main(["bench", "bus", "--case", "mit", "--steps", "0", "--duration", "1", "--no-two-bus", "--priority", "0",
                  "--schedule", "overlapped", "--work-dir", str(tmp_path / "w"), "--json", str(out)])
@@ -187,6 +191,9 @@ def test_bench_bus_writes_the_report(tmp_path: Path) -> None:
         assert_cpu_waits(t["cpu_waits"])
     assert 0.0 <= case["achieved_over_limit"] <= 1.0
     assert case["io_schedule"] == "overlapped" and set(case["schedules"]) == {"overlapped"}
+    # without cyclictest nothing is discounted, and the bench says so
+    assert rep["cyclictest"] is False and all(t["machine_lost_slots"] == 0 for t in case["trials"])
+    assert "cyclictest not found" in capsys.readouterr().out
 
 
 def test_bench_hop_measures_the_hub_beside_a_raw_socket(tmp_path: Path) -> None:
