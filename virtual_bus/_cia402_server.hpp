@@ -280,14 +280,7 @@ PyObject* py_cia_server(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
   if (!finite_number(args[6], "substep_s", sv.substep) || !finite_number(args[7], "period_s", sv.period) ||
       !finite_number(args[8], "lag_max_s", sv.lag_max))
     return nullptr;
-  if (args[10] != Py_None) {
-    if (!finite_number(args[10], "answer_delay_s", sv.answer_delay)) return nullptr;
-    if (sv.answer_delay < 0.0) {
-      PyErr_Format(PyExc_ValueError, "answer_delay_s must be >= 0, got %g", sv.answer_delay);
-      return nullptr;
-    }
-    sv.stamps = true;
-  }
+  if (!answer_delay_arg(args[10], sv.answer_delay, sv.stamps)) return nullptr;
   if (!(sv.substep > 0.0) || !(sv.period > 0.0) || sv.fd < 0) {
     PyErr_Format(PyExc_ValueError, "need substep_s > 0, period_s > 0 and a socket, got %g, %g, fd %d", sv.substep,
                  sv.period, sv.fd);
@@ -305,17 +298,10 @@ PyObject* py_cia_server(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
       sv.route[static_cast<int>(cob)] = static_cast<int>(i * cia::SLOTS + k);
     }
   }
-  if (args[9] != Py_None) {
-    if (PyObject_GetBuffer(args[9], &sv.trace_view, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE | PyBUF_FORMAT) != 0)
-      return nullptr;
-    if (sv.trace_view.itemsize != 8 || std::strcmp(sv.trace_view.format, "d") != 0 || sv.trace_view.len % 32 != 0) {
-      PyErr_SetString(PyExc_ValueError, "trace must be a float64 array of rows of 4");
-      return nullptr;
-    }
+  if (!trace_arg(args[9], sv.trace_view, sv.trace, sv.trace_rows)) return nullptr;
+  if (sv.trace != nullptr) {
     Py_INCREF(args[9]);
     sv.held_objects[slot] = args[9];
-    sv.trace = static_cast<double*>(sv.trace_view.buf);
-    sv.trace_rows = static_cast<long>(sv.trace_view.len / 32);
   }
   sv.pending.resize(static_cast<size_t>(n * cia::SLOTS * cia::kStamped));
   sv.order.resize(static_cast<size_t>(n * cia::SLOTS));

@@ -102,4 +102,32 @@ bool hold_view(PyObject* obj, Py_buffer& view, const char* name, Py_ssize_t byte
   return true;
 }
 
+// The servers' optional answer_delay_s argument: None (no ready times) or a finite delay >= 0,
+// after which each answer is ready (`stamps` then true).
+bool answer_delay_arg(PyObject* arg, double& delay, bool& stamps) {
+  stamps = false;
+  if (arg == Py_None) return true;
+  if (!finite_number(arg, "answer_delay_s", delay)) return false;
+  if (delay < 0.0) {
+    PyErr_Format(PyExc_ValueError, "answer_delay_s must be >= 0, got %g", delay);
+    return false;
+  }
+  stamps = true;
+  return true;
+}
+
+// The servers' optional trace argument: None, or a float64 array of rows of 4 held in `view`
+// (the caller keeps a reference to the object).
+bool trace_arg(PyObject* arg, Py_buffer& view, double*& trace, long& rows) {
+  if (arg == Py_None) return true;
+  if (PyObject_GetBuffer(arg, &view, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE | PyBUF_FORMAT) != 0) return false;
+  if (view.itemsize != 8 || std::strcmp(view.format, "d") != 0 || view.len % 32 != 0) {
+    PyErr_SetString(PyExc_ValueError, "trace must be a float64 array of rows of 4");
+    return false;
+  }
+  trace = static_cast<double*>(view.buf);
+  rows = static_cast<long>(view.len / 32);
+  return true;
+}
+
 }  // namespace
