@@ -1,6 +1,6 @@
 """Ready times (wire.TX_TRAILER): an emulated drive tells the hub when the drive it models had
 its answer ready, so the answer's place on the wire is the model's and not the plant process's
-wake-up; the hub bounds what it believes (virtual_bus.hub: Hub._ready_arrival).
+wake-up; the hub bounds what it believes (virtual_bus.hub_wire.ready_arrival).
 
 Slow bit rates give every answer a frame time of milliseconds, far longer than any thread here
 takes to answer, so the assertions are on the hub's own timestamps, exact to a double's epoch

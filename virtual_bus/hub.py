@@ -63,7 +63,7 @@ from virtual_bus.hub_control import HubControl, read_hub_stats
 from virtual_bus.spin import SpinEstimate
 from virtual_bus.hub_sockets import Client, HubSockets
 from virtual_bus.hub_wire import (Corrupted, Dropped, FrameInfo, FrameTimes, Pending,
-                                  arbitration_key)
+                                  arbitration_key, ready_arrival)
 
 __all__ = ["DEFAULT_SPIN_S", "Hub", "arbitration_key", "read_hub_stats"]
 
@@ -246,21 +246,12 @@ class Hub(HubSockets, HubControl):
         key, bits, dur, arb_id, extended = info
         pending = Pending(data, key, arrival, bits, dur, c, arb_id, extended)
         if ready is not None and self._realtime:
-            pending.arrival = self._ready_arrival(c, arrival, ready - self._epoch, dur)
-            pending.ready = min(ready - self._epoch, pending.arrival)
+            ready -= self._epoch
+            pending.arrival, late = ready_arrival(arrival, ready, dur)
+            pending.ready = min(ready, pending.arrival)
+            c.ready_stamped += 1
+            c.ready_late += late
         c.fifo.append(pending)
-
-    @staticmethod
-    def _ready_arrival(c: Client, arrival: float, ready: float, dur: float) -> float:
-        """A frame's arrival on the wire model given the time its sender had it ready (bus clock):
-        that time, but never after the frame reached the hub, nor more than the frame's own duration
-        before it -- its end, and so its delivery, is never before the hub had it (earlier: late)."""
-        c.ready_stamped += 1
-        earliest = arrival - dur
-        if ready < earliest:
-            c.ready_late += 1
-            return earliest
-        return ready if ready < arrival else arrival
 
     def _advance(self) -> None:
         now = self._wall() if self._realtime else math.inf

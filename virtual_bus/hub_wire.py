@@ -25,6 +25,17 @@ def arbitration_key(arb_id: int, extended: bool, remote: bool) -> int:
     return (arb_id << 21) | (int(remote) << 20)
 
 
+def ready_arrival(arrival: float, ready: float, dur: float) -> tuple[float, bool]:
+    """A frame's arrival on the wire model given the time its sender had it ready (bus clock):
+    that time, but never after the frame reached the hub, nor more than the frame's own duration
+    before it -- its end, and so its delivery, is never before the hub had it; and whether the
+    sender was late (ready earlier than that)."""
+    earliest = arrival - dur
+    if ready < earliest:
+        return earliest, True
+    return (ready if ready < arrival else arrival), False
+
+
 class FrameTimes:
     """Bits and wire time of each kind of frame at the hub's bitrates (cached: few kinds recur)."""
 
