@@ -110,7 +110,9 @@ def test_hub_process_sigint_and_virtual_timing(tmp_path: Path) -> None:
             assert echo is not None and not echo.is_rx and echo.timestamp == pytest.approx(111e-6)
             assert read_hub_stats(path)["fault_config"]["drop_rate"] == 0.5
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(10) == 0
+        # a bound on liveness, not a timing: beside realtime demos (SCHED_FIFO) this normal-
+        # priority test took up to 3.6 s in all here, and its hub more than 10 s to exit once in a full run
+        assert proc.wait(30) == 0
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -28,8 +28,10 @@ from hil.replay import replay
 from tests.conftest import CONFIGS, REPO
 
 DURATION_S = 1.0
-#: realtime runs: missing feedback frames allowed per cycle (host stalls; see the test)
-MISSING_SHARE_MAX = 0.02
+#: realtime runs: missing feedback frames allowed per cycle. A schedule that loses feedback loses
+#: a frame per joint in most cycles (~3 per cycle); a host stall under the suite costs a few
+#: dozen in a 1 s run (54 once, in a fresh-clone run of the sixteenth session), which 0.02 failed
+MISSING_SHARE_MAX = 0.1
 RPDO1_IDS = (0x201, 0x202, 0x203)
 
 
@@ -127,9 +129,9 @@ def test_cia402_compute_lead_in_realtime_falls_back_when_there_is_no_time(tmp_pa
     assert early["loop"]["computed_before_sync"] > 0
     assert short["loop"]["computed_before_sync"] == 0  # 10 µs of lead: less than any compute
     for result in (early, short):
-        # a host stall in this 1 s realtime run can make a few answers late for their cycle (15 in
-        # one run of many on this 2-core machine under the suite); a schedule that lost feedback
-        # would lose it in most cycles
+        # a host stall in this 1 s realtime run can make answers late for their cycle (up to 54 in
+        # runs under the suite on this 2-core machine); a schedule that lost feedback would lose it
+        # in most cycles
         loop = result["loop"]
         assert result["exit_code"] == 0 and loop["missing_frames"] <= MISSING_SHARE_MAX * loop["cycles"], loop
     assert lossy["exit_code"] == 0 and lossy["bus"]["injected"]["can0"]["dropped"] > 0, lossy["bus"]
