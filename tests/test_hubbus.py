@@ -16,6 +16,7 @@ from typing import Iterator
 import can
 import pytest
 
+from tests.conftest import REPO
 from virtual_bus import timing
 from virtual_bus.bus import HubBus
 from virtual_bus.errors import HubConnectionLost, HubInitError, HubNotFoundError, HubTimeoutError
@@ -110,12 +111,37 @@ def test_hub_process_sigint_and_virtual_timing(tmp_path: Path) -> None:
             assert echo is not None and not echo.is_rx and echo.timestamp == pytest.approx(111e-6)
             assert read_hub_stats(path)["fault_config"]["drop_rate"] == 0.5
         proc.send_signal(signal.SIGINT)
-        # a bound on liveness, not a timing: beside realtime demos (SCHED_FIFO) this normal-
-        # priority test took up to 3.6 s in all here, and its hub more than 10 s to exit once in a full run
-        assert proc.wait(30) == 0
+        assert proc.wait(10) == 0  # it could hang in select (the next test says why)
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_hub_process_serves_with_its_wake_socket_as_the_signal_wakeup_fd(tmp_path: Path) -> None:
+    """A SIGINT or SIGTERM that lands after the hub's loop looked at its stop flag and before its
+    select() blocks runs its Python handler only once select returns: on an idle bus, never.
+    Beside two realtime demos that hung the hub in 2 of 74 stops (none in 300 since), until
+    SIGKILL, with its stats lost; the test above failed so in full runs. The C-level handler now writes to the hub's wake socket
+    (signal.set_wakeup_fd). The race cannot be placed on purpose, so this checks the mechanism:
+    the wakeup fd is the hub's while it serves, and is reset after."""
+    script = textwrap.dedent(f"""
+        import signal, sys
+        from virtual_bus import hub_cli
+        from virtual_bus.hub import Hub
+
+        def serve(self):
+            fd = signal.set_wakeup_fd(-1)
+            signal.set_wakeup_fd(fd)
+            print("serving", fd == self.wakeup_fd, fd >= 0, flush=True)
+
+        Hub.serve_forever = serve
+        code = hub_cli.run_hub(["--socket", {str(tmp_path / "w.sock")!r}, "--timing", "virtual"])
+        print("after", signal.set_wakeup_fd(-1), flush=True)
+        sys.exit(code)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.splitlines()[1:] == ["serving True True", "after -1"], proc.stdout
 
 
 def test_bad_fault_spec_exits_with_a_named_error(tmp_path: Path) -> None:

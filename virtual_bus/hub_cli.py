@@ -51,6 +51,11 @@ def run_hub(argv: Sequence[str] | None = None) -> int:
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: hub.request_stop())
+    # A signal that lands after the loop's last look at its stop flag and before its select()
+    # runs its Python handler only once select returns: on an idle bus, never (the hub hung
+    # until SIGKILL, its stats lost). The C-level handler writes to the wake socket instead,
+    # so that select returns and the handler runs.
+    signal.set_wakeup_fd(hub.wakeup_fd, warn_on_full_buffer=False)
     # the start-up objects go to the permanent generation: a full collection in the middle of
     # a frame would hold the bus for milliseconds
     gc.collect()
@@ -59,6 +64,7 @@ def run_hub(argv: Sequence[str] | None = None) -> int:
     try:
         hub.serve_forever()
     finally:
+        signal.set_wakeup_fd(-1)  # before close() closes the socket the handler writes to
         stats = hub.stats()
         hub.close()
         if args.stats_json:

@@ -173,6 +173,11 @@ class HubSockets:
         if self._error is not None:
             raise HubError(f"hub at {self.socket_path} failed: {self._error!r}") from self._error
 
+    @property
+    def wakeup_fd(self) -> int:
+        """The fd whose write wakes the loop's select(): for ``signal.set_wakeup_fd`` (hub_cli)."""
+        return self._wake_w.fileno()
+
     def request_stop(self) -> None:
         """Ask the loop to end (thread- and signal-safe)."""
         self._stop = True
