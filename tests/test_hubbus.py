@@ -120,7 +120,7 @@ def test_hub_process_sigint_and_virtual_timing(tmp_path: Path) -> None:
 def test_hub_process_serves_with_its_wake_socket_as_the_signal_wakeup_fd(tmp_path: Path) -> None:
     """A SIGINT or SIGTERM that lands after the hub's loop looked at its stop flag and before its
     select() blocks runs its Python handler only once select returns: on an idle bus, never.
-    Beside two realtime demos that hung the hub in 2 of 74 stops (none in 300 since), until
+    Beside two realtime demos that hung the hub in 2 of 76 stops (none in 300 since), until
     SIGKILL, with its stats lost; the test above failed so in full runs. The C-level handler now writes to the hub's wake socket
     (signal.set_wakeup_fd). The race cannot be placed on purpose, so this checks the mechanism:
     the wakeup fd is the hub's while it serves, and is reset after."""
