@@ -124,9 +124,11 @@ def test_the_compiled_loop_answers_as_the_python_way_would(sock_dir: Path, fault
                 deadline = time.monotonic() + 2.0
                 while live.buses[0].group.enabled().any() and time.monotonic() < deadline:
                     host_bus.recv(0.01)  # until the emulator took the stop (the Python way)
-            plant = {c["name"]: c for c in read_hub_stats(sock)["clients"]}["plant"]
             listener.send(can.Message(arbitration_id=0x7FF, is_extended_id=False))  # the end, for the listener
             heard.wait(WAIT)
+            # the emulator is stopped; its last frames may still have been on their way through the hub
+            # until the end frame, queued after them, came back: only now is its tx count final
+            plant = {c["name"]: c for c in read_hub_stats(sock)["clients"]}["plant"]
         finally:
             dev.shutdown()
             host_bus.shutdown()
