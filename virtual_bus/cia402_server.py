@@ -36,9 +36,8 @@ from drivers.cia402.codec import NmtState, Od, error_register_for
 from drivers.cia402.statemachine import State402, device_transition, statusword_for
 from virtual_bus.cia402_device import Cia402DeviceGroup
 from virtual_bus.cia402_pdo import Pdo
-from virtual_bus.errors import PlantError
 from virtual_bus.mit_realtime import next_event_t
-from virtual_bus.mit_server import RETURN_EVERY_S, TIMER
+from virtual_bus.mit_server import RETURN_EVERY_S, serve_outcome
 
 if TYPE_CHECKING:
     from virtual_bus.cia402_drive_model import EmulatedDrive
@@ -236,15 +235,7 @@ class CompiledCiaServer:
             io[native.CIA_IO_RETURN_BY] = 0.0
         reason = native.cia_serve(self._server, io)
         self._settle()
-        if reason == native.SERVE_NONFINITE:
-            raise PlantError(f"plant state became non-finite near t={plant.t:.6f} s in the compiled CiA 402 loop "
-                             f"(q={plant.q.tolist()}, dq={plant.dq.tolist()})")
-        if reason == native.SERVE_TIMER:
-            return TIMER
-        length = int(io[native.CIA_IO_LENGTH])
-        if length == 0:
-            return bus.recv(0.0)  # the socket failed or the hub went away: recv raises, naming it
-        return bus.take_datagram(length)
+        return serve_outcome(reason, native, bus, plant, int(io[native.CIA_IO_LENGTH]), "CiA 402")
 
     def _settle(self) -> None:
         """What the compiled loop did, into the emulator, its plant, drives and bus."""

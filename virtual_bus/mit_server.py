@@ -42,6 +42,23 @@ RETURN_EVERY_S = 1.0
 TIMER = None
 
 
+def serve_outcome(reason: int, native: Any, bus: Any, plant: Any, length: int, kind: str) -> can.Message | None:
+    """What a compiled plant loop's return means for the emulator's run loop (both return the
+    same way, _plant_server.hpp): TIMER, the frame it left for Python, or the error it stopped on.
+
+    :raises can.CanError: the bus failed (``length`` 0: recv raises, naming it).
+    :raises PlantError: the arm's state became non-finite.
+    """
+    if reason == native.SERVE_NONFINITE:
+        raise PlantError(f"plant state became non-finite near t={plant.t:.6f} s in the compiled {kind} loop "
+                         f"(q={plant.q.tolist()}, dq={plant.dq.tolist()})")
+    if reason == native.SERVE_TIMER:
+        return TIMER
+    if length == 0:
+        return bus.recv(0.0)  # the socket failed or the hub went away: recv raises, naming it
+    return bus.take_datagram(length)
+
+
 class CompiledMitServer:
     """The compiled loop of one emulator (build() says whether it can have one)."""
 
@@ -124,15 +141,7 @@ class CompiledMitServer:
             io[native.IO_RETURN_BY] = 0.0
         reason = native.mit_serve(self._server, io)
         self._settle()
-        if reason == native.SERVE_NONFINITE:
-            raise PlantError(f"plant state became non-finite near t={plant.t:.6f} s in the compiled MIT loop "
-                             f"(q={plant.q.tolist()}, dq={plant.dq.tolist()})")
-        if reason == native.SERVE_TIMER:
-            return TIMER
-        length = int(io[native.IO_LENGTH])
-        if length == 0:
-            return bus.recv(0.0)  # the socket failed or the hub went away: recv raises, naming it
-        return bus.take_datagram(length)
+        return serve_outcome(reason, native, bus, plant, int(io[native.IO_LENGTH]), "MIT")
 
     def _settle(self) -> None:
         """What the compiled loop did, into the emulator, its plant, group and bus."""
